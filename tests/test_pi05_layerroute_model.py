@@ -297,12 +297,15 @@ def test_repeated_batch_loss_falls():
     assert losses[-1] < 0.7 * losses[0], losses
 
 
-@pytest.mark.parametrize("route", ["current", "initial", "independent", "static_mixture", "deep"])
-def test_inference_cache_gives_the_direct_computation(route):
-    """Keys once per observation and per-candidate adapter K/V mixed per step (exact rewrite)."""
+@pytest.mark.parametrize(
+    ("route", "pad_tokens"),
+    [*((route, 2) for route in ROUTE_RULES), ("current", 0)],  # 0: no padding, no attention mask
+)
+def test_inference_cache_gives_the_direct_computation(route, pad_tokens):
+    """Route plans once per observation and per-candidate adapter K/V mixed per step (exact rewrite)."""
     policy = tiny_policy(route=route)
     randomize_routing(policy)
-    inputs = model_inputs(policy, make_batch(pad_tokens=2))
+    inputs = model_inputs(policy, make_batch(pad_tokens=pad_tokens))
     noise, _ = _noise_and_time(2, policy.config)
     policy.config.inference_cache = False
     with policy.record_routing() as direct_rec:
@@ -316,5 +319,39 @@ def test_inference_cache_gives_the_direct_computation(route):
     assert direct_projections == []  # no per-step projection of a T_v x D_v mixture
     torch.testing.assert_close(cached, direct, rtol=1e-5, atol=1e-5)
     for a, b in zip(direct_rec.passes, cached_rec.passes, strict=True):
+        assert a.alpha.keys() == b.alpha.keys() and a.rho.keys() == b.rho.keys()
         for site in a.alpha:
             torch.testing.assert_close(a.alpha[site], b.alpha[site], rtol=1e-5, atol=1e-6)
+        for site in a.rho:
+            torch.testing.assert_close(a.rho[site], b.rho[site], rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_denoise_step_gives_the_eager_actions():
+    """compile_denoise_step: torch.compile of the Euler step, same actions (float rounding)."""
+    from lerobot_layerroute.policies import common
+
+    policy = tiny_policy()
+    randomize_routing(policy)
+    inputs = model_inputs(policy, make_batch(pad_tokens=2))
+    noise, _ = _noise_and_time(2, policy.config)
+    eager = policy.model.sample_actions(*inputs, noise=noise.clone())
+    policy.config.compile_denoise_step = True
+    policy.config.compile_mode = "default"
+    compiled = policy.model.sample_actions(*inputs, noise=noise.clone())
+    assert (type(policy.model), "denoise_step_routed", "default") in common._COMPILED
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
+
+
+def test_lerobot_compile_model_flag_is_honoured_at_the_tiny_preset():
+    """LeRobot compiles sample_actions and forward when compile_model is set; so do we at tiny size."""
+    from lerobot_layerroute.policies.pi05_layerroute.modeling_pi05_layerroute import PI05LayerRoutePolicy
+
+    previous = torch.get_float32_matmul_precision()
+    try:
+        config = tiny_config()
+        config.compile_model = True
+        model = PI05LayerRoutePolicy(config).model
+        for name in ("sample_actions", "forward"):
+            assert getattr(getattr(model, name), "_torchdynamo_orig_callable", None) is not None, name
+    finally:
+        torch.set_float32_matmul_precision(previous)

@@ -167,3 +167,50 @@ def test_indivisible_width_raises():
         CrossAttentionAdapter(12, D_V)  # 12 % 8 != 0
     with pytest.raises(ValueError):
         CrossAttentionAdapter(D_A, D_V, num_heads=3)
+
+
+@pytest.mark.parametrize("use_mask", (True, False))
+def test_cached_head_layout_path_matches_reference(use_mask):
+    """project_context_heads + attend_residual (the inference cache) = the equations."""
+    from lerobot_layerroute.routing import attention_mask
+
+    m = make()
+    A, V, mask = inputs()
+    mask = mask if use_mask else None
+    with torch.no_grad():
+        kv = m.project_context_heads(V)
+        assert kv.shape == (B, 2, H, T_V, D_A // H)
+        out = m.attend_residual(A, kv, attention_mask(mask))
+        ref = ref_adapter(m, A, V, mask)
+    torch.testing.assert_close(out, ref, atol=ATOL, rtol=ATOL)
+
+
+def test_head_layout_projection_of_stacked_candidates_is_per_candidate():
+    m = make()
+    _, V, _ = inputs()
+    stacked = torch.stack([V, 2 * V + 1, -V], dim=1)  # [B, K, T_v, D_v]
+    with torch.no_grad():
+        together = m.project_context_heads(stacked)
+        for n in range(3):
+            torch.testing.assert_close(together[:, n], m.project_context_heads(stacked[:, n]))
+
+
+def test_attention_mask_is_none_only_when_every_token_is_valid():
+    from lerobot_layerroute.routing import attention_mask
+
+    _, _, mask = inputs()
+    assert attention_mask(None) is None
+    assert attention_mask(torch.ones(B, T_V, dtype=torch.bool)) is None
+    out = attention_mask(mask)
+    assert out.shape == (B, 1, 1, T_V) and out.dtype == torch.bool
+    assert torch.equal(out[:, 0, 0], mask)
+
+
+def test_cached_path_keeps_the_action_dtype_under_a_bfloat16_adapter():
+    m = make().to(torch.bfloat16)
+    A, V, mask = inputs()
+    with torch.no_grad():
+        out = m.attend_residual(A, m.project_context_heads(V), mask[:, None, None, :])
+        direct = m(A, V, mask)
+    assert out.dtype == torch.float32
+    torch.testing.assert_close(out, direct, atol=1e-2, rtol=1e-2)

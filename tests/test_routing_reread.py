@@ -181,3 +181,27 @@ def test_memory_snapshot_does_not_grow():
     view = memory.snapshot()
     memory.append(torch.randn(1, 2, 4))
     assert len(view) == 1 and len(memory) == 2
+
+
+def test_read_from_memory_has_the_gradients_of_forward():
+    from lerobot_layerroute.routing import ActionMemory
+
+    torch.manual_seed(1)
+    reread = ActionStateReread(8, init_std=0.5)
+    states = [torch.randn(2, 3, 8, requires_grad=True) for _ in range(3)]
+    current = torch.randn(2, 3, 8, requires_grad=True)
+    memory = ActionMemory()
+    for s in states:
+        memory.append(s)
+    weights = torch.randn(2, 3, 8)
+    grads = []
+    for run in (lambda: reread.read(memory, current), lambda: reread([*states, current])):
+        reread.zero_grad()
+        for x in (*states, current):
+            x.grad = None
+        a_hat, rho = run()
+        ((a_hat * weights).sum() + rho.square().sum()).backward()
+        params = [reread.query.grad.clone(), reread.norm.weight.grad.clone()]
+        grads.append([x.grad.clone() for x in (*states, current)] + params)
+    for g_read, g_fwd in zip(*grads, strict=True):
+        torch.testing.assert_close(g_read, g_fwd, rtol=1e-5, atol=1e-6)

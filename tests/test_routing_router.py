@@ -460,3 +460,107 @@ def test_bfloat16_router_keeps_float32_alpha(route):
     assert mixed.dtype == torch.bfloat16
     if route in ("uniform", "shallow", "middle", "deep"):
         torch.testing.assert_close(alpha, expected_alpha(router, action, a_init, cands), atol=ATOL, rtol=0)
+
+
+# ---------------------------------------------------------------- inference plans (exact rewrites)
+
+
+@pytest.mark.parametrize("route", ROUTE_RULES)
+def test_route_plan_gives_the_reference_alpha(route):
+    """Keys folded into W_q and the LayerNorm affine: the same alpha as the equations."""
+    router = build(route)
+    if router.uses_query:
+        with torch.no_grad():
+            router.norm_a.bias.normal_()  # the folded offset must carry the LayerNorm bias
+    action, a_init, cands = make_inputs()
+    with torch.no_grad():
+        pooled = torch.stack([ref_pool(v, None) for v in cands], dim=1)
+        keys = router.candidate_keys(pooled) if router.uses_query else None
+        plan = router.plan(B, action.device, keys)
+        alpha = plan.weights(action, a_init)
+        ref_alpha = expected_alpha(router, action, a_init, cands)
+    assert alpha.shape == (B, K) and alpha.dtype == torch.float32
+    torch.testing.assert_close(alpha, ref_alpha, atol=ATOL, rtol=0)
+    # alpha is stored only where it cannot depend on the action state
+    assert (plan.alpha is None) == (route in ("current", "initial"))
+
+
+def test_route_plan_follows_the_action_state():
+    router = build("current")
+    action, a_init, cands = make_inputs()
+    with torch.no_grad():
+        keys = router.candidate_keys(torch.stack([ref_pool(v, None) for v in cands], dim=1))
+        plan = router.plan(B, action.device, keys)
+        assert (plan.weights(action) - plan.weights(a_init)).abs().max() > 1e-3
+        torch.testing.assert_close(
+            plan.weights(a_init), expected_alpha(router, a_init, a_init, cands), atol=ATOL, rtol=0
+        )
+
+
+def test_route_plan_of_one_candidate_is_one():
+    router = build("current", num_candidates=1)
+    plan = router.plan(B, torch.device("cpu"))
+    torch.testing.assert_close(plan.weights(torch.randn(B, T_A, D_A)), torch.ones(B, 1))
+
+
+def test_initial_plan_without_a_init_raises():
+    router = build("initial")
+    keys = torch.randn(B, K, D_SEL)
+    with pytest.raises(ValueError, match="action_init"):
+        router.plan(B, torch.device("cpu"), keys).weights(torch.randn(B, T_A, D_A))
+
+
+def test_query_plan_without_keys_raises():
+    with pytest.raises(ValueError, match="keys"):
+        build("current").plan(B, torch.device("cpu"))
+
+
+@pytest.mark.parametrize("trailing", [(T_V, D_V), (2, 3, T_V, 4)])
+def test_mix_of_stacked_candidates_equals_the_sum(trailing):
+    from lerobot_layerroute.routing import mix_candidates
+
+    g = torch.Generator().manual_seed(3)
+    stacked = torch.randn(B, K, *trailing, generator=g)
+    alpha = torch.softmax(torch.randn(B, K, generator=g), dim=-1)
+    expected = sum(alpha[:, n].view(B, *[1] * len(trailing)) * stacked[:, n] for n in range(K))
+    torch.testing.assert_close(mix_candidates(alpha, stacked), expected, atol=ATOL, rtol=ATOL)
+    # the list form gives the same mixture
+    if len(trailing) == 2:
+        listed = mix_candidates(alpha, list(stacked.unbind(1)))
+        torch.testing.assert_close(listed, expected, atol=ATOL, rtol=ATOL)
+    # one candidate: alpha is 1 and the candidate passes through
+    torch.testing.assert_close(mix_candidates(torch.ones(B, 1), stacked[:, :1]), stacked[:, 0])
+
+
+@pytest.mark.parametrize("route", ROUTE_RULES)
+def test_plans_of_sites_sharing_candidates_equal_the_per_site_plans(route):
+    """plan_sites (batched keys and folded queries of all sites) = each site's own plan."""
+    from lerobot_layerroute.routing import plan_sites
+
+    routers = [randomise(build(route, randomised=False), seed=s) for s in range(3)]
+    for r in routers:
+        if r.uses_query:
+            with torch.no_grad():
+                r.norm_a.bias.normal_()
+                r.norm_v.bias.normal_()
+    action, a_init, cands = make_inputs()
+    pooled = torch.stack([ref_pool(v, None) for v in cands], dim=1)
+    plans = plan_sites(routers, B, action.device, pooled if routers[0].uses_query else None)
+    for router, plan in zip(routers, plans, strict=True):
+        with torch.no_grad():
+            expected = expected_alpha(router, action, a_init, cands)
+            torch.testing.assert_close(plan.weights(action, a_init), expected, atol=ATOL, rtol=0)
+
+
+def test_masked_mean_of_a_stack_is_per_candidate():
+    from lerobot_layerroute.routing import masked_mean_stacked
+
+    _, _, cands = make_inputs()
+    mask = torch.ones(B, T_V, dtype=torch.bool)
+    mask[0, 3:] = False
+    stacked = torch.stack(cands, dim=1)
+    for m in (mask, None):
+        expected = torch.stack([ref_pool(v, m) for v in cands], dim=1)
+        torch.testing.assert_close(masked_mean_stacked(stacked, m), expected, atol=ATOL, rtol=ATOL)
+    with pytest.raises(ValueError, match="mask shape"):
+        masked_mean_stacked(stacked, mask[:, :-1])

@@ -247,13 +247,35 @@ def test_static_checkpoint_loads_as_base_with_new_routing(tiny_qwen_vl_dir, tmp_
         torch.testing.assert_close(routed.state_dict()[k], v, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("route", ["current", "initial", "independent"])
-def test_key_cache_gives_the_direct_computation(tiny_qwen_vl_dir, route):
+@pytest.mark.parametrize("route", ROUTE_RULES)
+def test_inference_cache_gives_the_direct_computation(tiny_qwen_vl_dir, route):
+    """Route plans (folded keys, or fixed alpha and mixture) = routing from scratch every step."""
     policy = tiny_policy(tiny_qwen_vl_dir, route=route)
     randomize_routing(policy)
     noise = torch.randn(2, CHUNK, ACTION_DIM)
     policy.config.inference_cache = False
-    direct = policy.predict_action_chunk(make_batch(), noise=noise)
+    with policy.record_routing() as direct_rec:
+        direct = policy.predict_action_chunk(make_batch(), noise=noise)
     policy.config.inference_cache = True
-    cached = policy.predict_action_chunk(make_batch(), noise=noise)
+    with policy.record_routing() as cached_rec:
+        cached = policy.predict_action_chunk(make_batch(), noise=noise)
     torch.testing.assert_close(cached, direct, rtol=1e-5, atol=1e-5)
+    for a, b in zip(direct_rec.passes, cached_rec.passes, strict=True):
+        assert a.alpha.keys() == b.alpha.keys() and len(a.alpha) > 0
+        for site in a.alpha:
+            torch.testing.assert_close(a.alpha[site], b.alpha[site], rtol=1e-5, atol=1e-6)
+        for site in a.rho:
+            torch.testing.assert_close(a.rho[site], b.rho[site], rtol=1e-5, atol=1e-6)
+
+
+def test_compiled_denoise_step_gives_the_eager_actions(tiny_qwen_vl_dir):
+    from lerobot_layerroute.policies import common
+
+    policy = tiny_policy(tiny_qwen_vl_dir)
+    randomize_routing(policy)
+    noise = torch.randn(2, CHUNK, ACTION_DIM)
+    eager = policy.predict_action_chunk(make_batch(), noise=noise)
+    policy.config.compile_denoise_step = True
+    compiled = policy.predict_action_chunk(make_batch(), noise=noise)
+    assert (type(policy.model), "velocity", policy.config.compile_mode) in common._COMPILED
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)

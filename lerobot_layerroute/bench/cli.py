@@ -4,7 +4,7 @@ Each subcommand prints one JSON object per variant (static / router-only / full)
 
     lerobot-layerroute-bench params  --policy pi05
     lerobot-layerroute-bench flops   --policy starvla [--no-inference-cache]
-    lerobot-layerroute-bench latency --policy pi05 --preset tiny [--warmup 50 --iters 100]
+    lerobot-layerroute-bench latency --policy pi05 --preset tiny [--warmup 50 --iters 100] [--compile]
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ import json
 import math
 import sys
 from collections.abc import Sequence
+
+import torch
 
 from .params import pi05_param_overhead, starvla_param_overhead
 
@@ -75,11 +77,17 @@ def run_latency(args: argparse.Namespace) -> list[dict]:
         iters=args.iters,
         train_iters=args.train_iters,
         inference_cache=args.inference_cache,
+        compile_step=args.compile,
+        compile_mode=args.compile_mode,
     )
-    return [
-        {"policy": args.policy, "preset": args.preset, "inference_cache": args.inference_cache, **r}
-        for r in rows
-    ]
+    settings = {
+        "policy": args.policy,
+        "preset": args.preset,
+        "inference_cache": args.inference_cache,
+        "compile": args.compile,
+        "threads": torch.get_num_threads(),
+    }
+    return [{**settings, **r} for r in rows]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -105,6 +113,15 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--warmup", type=int, default=50)
             p.add_argument("--iters", type=int, default=100)
             p.add_argument("--train-iters", type=int, default=20)
+            p.add_argument(
+                "--compile",
+                action="store_true",
+                help="torch.compile every variant's denoising step (compile_denoise_step=true)",
+            )
+            p.add_argument("--compile-mode", default="default", help="torch.compile mode (with --compile)")
+            p.add_argument(
+                "--threads", type=int, default=None, help="torch intra-op threads (default: torch's)"
+            )
     return parser
 
 
@@ -115,6 +132,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     elif args.command == "flops":
         rows = run_flops(args.policy, args.inference_cache)
     else:
+        if args.threads is not None:
+            torch.set_num_threads(args.threads)
         rows = run_latency(args)
     for row in rows:
         _emit(row)

@@ -105,13 +105,14 @@ def starvla_flops(
         state = torch.zeros(1, 7)
     layers = route.vlm_layers
 
-    def encode():
+    def encode(inference: bool = False):
         out = text(inputs_embeds=embeds, position_ids=positions, output_hidden_states=True, use_cache=False)
-        return route.prepare({n: out.hidden_states[n + 1] for n in layers}, mask, cache_keys=inference_cache)
+        states = {n: out.hidden_states[n + 1] for n in layers}
+        return route.prepare(states, mask, cache_keys=inference_cache, inference=inference)
 
     def inference():
         with torch.no_grad():
-            context = encode()
+            context = encode(inference=True)
             for k in range(num_steps):
                 t = torch.full((1,), int(1000 * k / num_steps), device="meta")
                 a, temb = head.embed(x, t, state)

@@ -68,7 +68,13 @@ def _time(fn: Callable[[], object], device: torch.device) -> float:
 
 
 def build_variants(
-    policy_type: str, preset: str, device: str, inference_cache: bool = True, workdir: Path | None = None
+    policy_type: str,
+    preset: str,
+    device: str,
+    inference_cache: bool = True,
+    workdir: Path | None = None,
+    compile_step: bool = False,
+    compile_mode: str = "default",
 ):
     """(policies by variant, batch builder) for ``pi05`` or ``starvla`` at ``preset`` size."""
     from lerobot.configs import FeatureType, PolicyFeature
@@ -97,6 +103,8 @@ def build_variants(
                 device=device,
                 routing=RoutingConfig(**VARIANTS[variant]),
                 inference_cache=inference_cache,
+                compile_denoise_step=compile_step,
+                compile_mode=compile_mode,
                 input_features=dict(features_in),
                 output_features=dict(features_out),
             )
@@ -135,6 +143,8 @@ def build_variants(
                 device=device,
                 routing=RoutingConfig(**VARIANTS[variant]),
                 inference_cache=inference_cache,
+                compile_denoise_step=compile_step,
+                compile_mode=compile_mode,
                 input_features=dict(features_in),
                 output_features=dict(features_out),
             )
@@ -169,13 +179,21 @@ def measure_latency(
     train_iters: int = 20,
     inference_cache: bool = True,
     progress: bool = True,
+    compile_step: bool = False,
+    compile_mode: str = "default",
 ) -> list[dict[str, float | str]]:
-    """Median latencies and ratios to static, one dict per variant."""
+    """Median latencies and ratios to static, one dict per variant.
+
+    ``compile_step`` compiles every variant's denoising step alike (the first warm-up
+    inference of each variant pays the compilation).
+    """
     from tqdm.auto import tqdm
 
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     dev = torch.device(device)
-    policies, make_batch = build_variants(policy_type, preset, device, inference_cache)
+    policies, make_batch = build_variants(
+        policy_type, preset, device, inference_cache, compile_step=compile_step, compile_mode=compile_mode
+    )
     batch = make_batch()
     timings = {v: Timing(v, [], []) for v in policies}
     with torch.no_grad():

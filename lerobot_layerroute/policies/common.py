@@ -1,10 +1,15 @@
-"""Pieces both routed policies share (recording routing weights, hub keyword handling)."""
+"""Pieces both routed policies share (recording routing weights, hub keyword handling,
+the compiled denoising step)."""
 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import functools
+from collections.abc import Callable, Iterator
 from typing import Any
+
+import torch
+from torch import nn
 
 from lerobot_layerroute.routing import RoutingRecorder
 
@@ -31,3 +36,19 @@ class RoutingRecording:
             yield recorder
         finally:
             self.model.recorder = previous
+
+
+_COMPILED: dict[tuple[type, str, str], Callable[..., Any]] = {}
+
+
+def compiled_method(module: nn.Module, name: str, mode: str) -> Callable[..., Any]:
+    """``module.<name>`` under ``torch.compile`` (static shapes), bound to ``module``.
+
+    The compiled function is built once per class, method and mode and kept outside the
+    module, so policies still pickle, deep-copy and ``save_pretrained`` as before; dynamo
+    guards tell instances apart.
+    """
+    key = (type(module), name, mode)
+    if key not in _COMPILED:
+        _COMPILED[key] = torch.compile(getattr(type(module), name), mode=mode, dynamic=False)
+    return functools.partial(_COMPILED[key], module)

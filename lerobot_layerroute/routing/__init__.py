@@ -1,6 +1,6 @@
 """Backbone-agnostic LayerRoute mechanism (plain PyTorch; imports nothing from LeRobot)."""
 
-from .adapter import CrossAttentionAdapter
+from .adapter import CrossAttentionAdapter, attention_mask
 from .config import FORCED_GROUPS, QUERY_ROUTES, ROUTE_RULES, RoutingConfig
 from .memory import (
     boundary_slot,
@@ -9,10 +9,10 @@ from .memory import (
     output_boundary,
     reread_memory_layers,
 )
-from .pooling import masked_mean
+from .pooling import masked_mean, masked_mean_stacked
 from .recorder import RoutingPass, RoutingRecorder
 from .reread import ActionMemory, ActionStateReread
-from .router import LayerMixtureRouter, forced_route_weights, mix_candidates
+from .router import LayerMixtureRouter, RoutePlan, forced_route_weights, mix_candidates, plan_sites
 
 __all__ = [
     "FORCED_GROUPS",
@@ -22,15 +22,19 @@ __all__ = [
     "ActionStateReread",
     "CrossAttentionAdapter",
     "LayerMixtureRouter",
+    "RoutePlan",
     "RoutingConfig",
     "RoutingPass",
     "RoutingRecorder",
+    "attention_mask",
     "boundary_slot",
     "fixed_boundaries",
     "forced_route_weights",
     "masked_mean",
+    "masked_mean_stacked",
     "mix_candidates",
     "online_causal_boundaries",
     "output_boundary",
+    "plan_sites",
     "reread_memory_layers",
 ]

@@ -10,6 +10,7 @@ four matrices keep PyTorch's default Linear init (Kaiming-uniform, a = sqrt(5)).
 
 from __future__ import annotations
 
+import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
@@ -46,7 +47,47 @@ class CrossAttentionAdapter(nn.Module):
         b, _, t, _ = out.shape
         return self.o_proj(out.transpose(1, 2).reshape(b, t, -1))
 
+    def project_context_heads(self, context: Tensor) -> Tensor:
+        """Keys and values of VLM contexts [..., T_v, D_v] in head layout [..., 2, H, T_v, d_h].
+
+        One matrix product with ``[W_k; W_v]`` for any number of leading dimensions (a site
+        projects all its stacked candidates at once), for caching.
+        """
+        weight = torch.cat([self.k_proj.weight, self.v_proj.weight], dim=0)
+        projected = F.linear(context.to(weight.dtype), weight)  # [..., T_v, 2 D_a]
+        *lead, t, _ = projected.shape
+        heads = projected.view(*lead, t, 2, self.num_heads, self.head_dim)
+        return heads.movedim(-4, -2).contiguous()
+
+    def attend_residual(self, action: Tensor, kv_heads: Tensor, attn_mask: Tensor | None) -> Tensor:
+        """A_pre = A_in + C from head-layout keys/values (:meth:`project_context_heads`).
+
+        ``attn_mask`` comes from :func:`attention_mask`; the output projection and the
+        residual are one fused ``addmm`` where the dtypes agree.
+        """
+        dtype = self.q_proj.weight.dtype
+        q = self._heads(F.linear(action.to(dtype), self.q_proj.weight))
+        out = F.scaled_dot_product_attention(q, kv_heads[:, 0], kv_heads[:, 1], attn_mask=attn_mask)
+        b, _, t, _ = out.shape
+        flat = out.transpose(1, 2).reshape(b * t, -1)
+        if action.dtype == dtype:
+            return torch.addmm(action.reshape(b * t, -1), flat, self.o_proj.weight.t()).view(action.shape)
+        return action + F.linear(flat, self.o_proj.weight).view(b, t, -1).to(action.dtype)
+
     def forward(self, action: Tensor, context: Tensor, vlm_mask: Tensor | None = None) -> Tensor:
         """A_pre = A_in + C."""
         keys, values = self.project_context(context)
         return action + self.attend(action, keys, values, vlm_mask).to(action.dtype)
+
+
+def attention_mask(vlm_mask: Tensor | None) -> Tensor | None:
+    """The SDPA mask [B, 1, 1, T_v] of valid VLM tokens, or None when every token is valid.
+
+    Prepared once per observation; None lets attention skip masking altogether (same result).
+    On the ``meta`` device (FLOP counting) the mask cannot be inspected and is kept.
+    """
+    if vlm_mask is None:
+        return None
+    if vlm_mask.device.type != "meta" and bool(vlm_mask.all()):
+        return None
+    return vlm_mask[:, None, None, :].to(torch.bool)

@@ -42,16 +42,20 @@ class ActionStateReread(nn.Module):
         """Same as ``forward([*memory.states, current])``, reusing the memory's normalised states.
 
         RMSNorm's scale folds into the query, ``q^T (w * x_hat) = (q * w)^T x_hat``, so each
-        earlier state is normalised once when it enters the memory, not at every site.
+        earlier state is normalised once when it enters the memory, not at every site; the
+        earlier and the current sources are scored and mixed without being concatenated:
+        ``a^ = sum_{i < M} rho_i A_i + rho_cur * current``.
         """
         if memory.stacked is None:
             return self.forward([current])
         query = self.query.float() * self.norm.weight.float()
-        normed = torch.cat([memory.normed, _rms_normalize(current, self.norm.eps).unsqueeze(2)], dim=2)
-        rho = torch.softmax(normed @ query, dim=-1)  # [B, T, M + 1]
-        sources = torch.cat([memory.stacked, current.unsqueeze(2)], dim=2)
-        a_hat = torch.einsum("btm,btmd->btd", rho.to(current.dtype), sources)
-        return a_hat, rho
+        eta = torch.cat(
+            [memory.normed @ query, (_rms_normalize(current, self.norm.eps) @ query).unsqueeze(-1)], dim=-1
+        )
+        rho = torch.softmax(eta, dim=-1)  # [B, T, M + 1]
+        weights = rho.to(current.dtype)
+        earlier = (weights[..., :-1, None] * memory.stacked).sum(dim=2)  # [B, T, D]
+        return torch.addcmul(earlier, current, weights[..., -1:]), rho
 
 
 def _rms_normalize(x: Tensor, eps: float) -> Tensor:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -41,6 +42,40 @@ def _layer_norm_fp32(norm: nn.LayerNorm, x: Tensor) -> Tensor:
     weight = None if norm.weight is None else norm.weight.float()
     bias = None if norm.bias is None else norm.bias.float()
     return F.layer_norm(x.float(), norm.normalized_shape, weight, bias, norm.eps)
+
+
+@dataclass
+class RoutePlan:
+    """One site's routing for one observation, prepared once for every denoising step.
+
+    Inference only (:meth:`LayerMixtureRouter.plan`). Where alpha does not depend on the
+    action state (fixed rules, ``static_mixture``, ``independent``, a single candidate) it
+    is stored; otherwise the keys are folded into the query projection and the LayerNorm
+    affine (exact up to float rounding), so that with ``x^ = LN_noaffine(p_a)``
+
+        l = <W_q (w * x^ + b), k_n> / sqrt(d_sel) = (M x^)_n + c_n,
+        M_n = (k_n^T W_q) * w / sqrt(d_sel),  c_n = k_n^T W_q b / sqrt(d_sel),
+
+    one batched matrix-vector product per site and step replaces LN, two projections and
+    the dot products.
+    """
+
+    alpha: Tensor | None = None  # [B, K] float32, fixed over the denoising steps
+    matrix: Tensor | None = None  # [B, K, D_a] float32
+    offset: Tensor | None = None  # [B, K, 1] float32
+    initial: bool = False  # query from a_init (route='initial') instead of the current state
+    eps: float = 1e-5
+
+    def weights(self, action: Tensor, action_init: Tensor | None = None) -> Tensor:
+        """alpha [B, K] for ``action`` [B, T_a, D_a] (all tokens valid, as at inference)."""
+        if self.alpha is not None:
+            return self.alpha
+        source = action_init if self.initial else action
+        if source is None:
+            raise ValueError("route='initial' needs action_init (the state entering the first site).")
+        x = F.layer_norm(source.float().mean(dim=1), (source.shape[-1],), eps=self.eps)
+        logits = torch.baddbmm(self.offset, self.matrix, x.unsqueeze(-1))
+        return torch.softmax(logits.squeeze(-1), dim=-1)
 
 
 class LayerMixtureRouter(nn.Module):
@@ -99,6 +134,27 @@ class LayerMixtureRouter(nn.Module):
         Depends on the VLM states only: constant over the denoising steps of one inference.
         """
         return F.linear(_layer_norm_fp32(self.norm_v, pooled_v), self.k_proj.weight.float())
+
+    @torch.no_grad()
+    def plan(self, batch_size: int, device: torch.device, keys: Tensor | None = None) -> RoutePlan:
+        """The :class:`RoutePlan` of one observation (``keys`` from :meth:`candidate_keys`)."""
+        if self.num_candidates == 1:
+            return RoutePlan(alpha=torch.ones(batch_size, 1, device=device))
+        if not self.uses_query or self.route == "independent":
+            return RoutePlan(alpha=self.weights(batch_size, keys=keys).contiguous())
+        if keys is None:
+            raise ValueError("A query route needs the candidate keys.")
+        w_q = self.q_proj.weight.float()  # [d_sel, D_a]
+        scale = 1.0 / math.sqrt(self.d_sel)
+        projected = keys.float() @ w_q  # [B, K, D_a]
+        weight = torch.ones_like(w_q[0]) if self.norm_a.weight is None else self.norm_a.weight.float()
+        bias = torch.zeros_like(w_q[0]) if self.norm_a.bias is None else self.norm_a.bias.float()
+        return RoutePlan(
+            matrix=(projected * weight * scale).contiguous(),
+            offset=(projected @ bias * scale).unsqueeze(-1),
+            initial=self.route == "initial",
+            eps=self.norm_a.eps,
+        )
 
     def query(self, pooled_a: Tensor) -> Tensor:
         """q = W_q LN_a(p) for a pooled action summary [B, D_a] (or c0) -> [B, d_sel]."""
@@ -187,13 +243,59 @@ class LayerMixtureRouter(nn.Module):
 def mix_candidates(alpha: Tensor, candidates: Sequence[Tensor] | Tensor) -> Tensor:
     """V~ = sum_n alpha_n V_n with one weight per sample, shared over tokens.
 
-    ``candidates`` is a sequence of K tensors [B, T, D] or one stacked [B, K, T, D] tensor
-    (one fused kernel: the inference path stacks once per observation).
+    ``candidates`` is a sequence of K tensors [B, T, D] or one stacked [B, K, ...] tensor
+    (one batched matrix product whatever the trailing shape; the inference path stacks once
+    per observation). With one candidate, alpha is 1 and the candidate is returned as is.
     """
     if isinstance(candidates, Tensor):
-        return torch.einsum("bk,bktd->btd", alpha.to(candidates.dtype), candidates)
+        b, k = candidates.shape[:2]
+        if k == 1:
+            return candidates[:, 0]
+        mixed = torch.bmm(alpha.to(candidates.dtype).view(b, 1, k), candidates.reshape(b, k, -1))
+        return mixed.view(b, *candidates.shape[2:])
     w = alpha.to(candidates[0].dtype)
     out = candidates[0] * w[:, 0, None, None]
     for n in range(1, len(candidates)):
         out = out + candidates[n] * w[:, n, None, None]
     return out
+
+
+@torch.no_grad()
+def plan_sites(
+    routers: Sequence[LayerMixtureRouter], batch: int, device: torch.device, pooled: Tensor | None = None
+) -> list[RoutePlan]:
+    """The route plans of several sites over the same pooled candidates [B, K, D_v].
+
+    Equal to ``[r.plan(B, device, r.candidate_keys(pooled)) for r in routers]`` (``pooled``
+    may be None for rules that read no keys); for ``current``/``initial`` sites the keys and
+    folded queries of all sites come from a few batched products (18 DiT sites at full size
+    share one candidate set).
+    """
+    query_sites = all(r.route in ("current", "initial") and r.num_candidates > 1 for r in routers)
+    same_sizes = query_sites and len({(r.d_sel, r.num_candidates, r.norm_v.eps) for r in routers}) == 1
+    affine = same_sizes and all(
+        n.weight is not None and n.bias is not None for r in routers for n in (r.norm_a, r.norm_v)
+    )
+    batched = pooled is not None and len(routers) > 1 and affine
+    if not batched:
+        return [r.plan(batch, device, r.candidate_keys(pooled) if r.uses_query else None) for r in routers]
+    first = routers[0]
+    k, d_v = pooled.shape[1:]
+    x = F.layer_norm(pooled.float(), (d_v,), eps=first.norm_v.eps).reshape(1, batch * k, d_v)
+    w_k = torch.stack([r.k_proj.weight for r in routers]).float()  # [R, d_sel, D_v]
+    w_v = torch.stack([r.norm_v.weight for r in routers]).float()  # [R, D_v]
+    b_v = torch.stack([r.norm_v.bias for r in routers]).float()
+    # k = W_k (w_v * x^ + b_v) = (W_k * w_v) x^ + W_k b_v
+    key_bias = torch.bmm(w_k, b_v.unsqueeze(-1)).transpose(1, 2)  # [R, 1, d_sel]
+    keys = torch.baddbmm(key_bias, x.expand(len(routers), -1, -1), (w_k * w_v.unsqueeze(1)).transpose(1, 2))
+    w_q = torch.stack([r.q_proj.weight for r in routers]).float()  # [R, d_sel, D_a]
+    scale = 1.0 / math.sqrt(first.d_sel)
+    w_a = torch.stack([r.norm_a.weight for r in routers]).float() * scale  # [R, D_a]
+    b_a = torch.stack([r.norm_a.bias for r in routers]).float() * scale
+    projected = torch.bmm(keys, w_q)  # [R, B K, D_a]
+    matrix = (projected * w_a.unsqueeze(1)).view(len(routers), batch, k, -1)
+    offset = torch.bmm(projected, b_a.unsqueeze(-1)).view(len(routers), batch, k, 1)
+    return [
+        RoutePlan(matrix=matrix[i], offset=offset[i], initial=r.route == "initial", eps=r.norm_a.eps)
+        for i, r in enumerate(routers)
+    ]

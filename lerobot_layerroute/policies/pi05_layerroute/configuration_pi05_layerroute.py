@@ -39,6 +39,10 @@ class PI05LayerRouteConfig(PI05Config):
     #: Inference: compute router keys and the adapter's per-candidate keys/values once per
     #: observation instead of at every Euler step (same actions up to float rounding).
     inference_cache: bool = True
+    #: Inference: ``torch.compile`` the denoising step (the part repeated every Euler step,
+    #: static shapes), with LeRobot's ``compile_mode``; the prefix stays eager. Narrower than
+    #: ``compile_model`` (LeRobot's: all of ``sample_actions`` and the training ``forward``).
+    compile_denoise_step: bool = False
 
     # The paper's pi0.5 schedule (App. "Optimization details", Table 8).
     optimizer_lr: float = 5e-5

@@ -32,8 +32,10 @@ from lerobot_layerroute.routing import (
     ActionStateReread,
     CrossAttentionAdapter,
     LayerMixtureRouter,
+    RoutePlan,
     RoutingConfig,
     RoutingRecorder,
+    attention_mask,
     boundary_slot,
     masked_mean,
     mix_candidates,
@@ -86,10 +88,12 @@ class RouteState:
     action_memory: ActionMemory = field(default_factory=ActionMemory)
     pooled_bank: dict[int, Tensor] = field(default_factory=dict)  # boundary -> [B, D_v] float32
     recorder: RoutingRecorder | None = None
-    #: Inference cache (:meth:`PI05LayerRoute.precompute`): router keys per site and the
-    #: adapter's keys/values of every causally available candidate per site.
-    keys: dict[int, Tensor] = field(default_factory=dict)
-    projected: dict[int, Tensor] = field(default_factory=dict)  # site -> [B, K, T_v, 2 D_a] (keys | values)
+    #: Inference cache (:meth:`PI05LayerRoute.precompute`): each site's route plan and the
+    #: adapter keys/values of its causally available candidates, [B, K, 2, H, T_v, d_h]
+    #: (or their fixed mixture [B, 2, H, T_v, d_h] where alpha is fixed), and the SDPA mask.
+    plans: dict[int, RoutePlan] = field(default_factory=dict)
+    projected: dict[int, Tensor] = field(default_factory=dict)
+    adapter_mask: Tensor | None = None
 
 
 class PI05LayerRoute(nn.Module):
@@ -125,34 +129,44 @@ class PI05LayerRoute(nn.Module):
             if self.pools_keys:
                 state.pooled_bank[boundary] = masked_mean(hidden, state.vlm_mask)
 
+    @torch.no_grad()
     def precompute(self, state: RouteState) -> None:
         """Per-observation work of the inference path, shared by every Euler step.
 
-        Router keys depend only on the VLM bank; the adapter's keys and values are linear
-        in the routed mixture, ``(sum_n alpha_n V_n) W = sum_n alpha_n (V_n W)``, so each
-        (site, candidate) pair is projected once (58 pairs at full size) and mixed per step
-        in the D_a-wide space. Same function, up to float rounding.
+        Router keys depend only on the VLM bank, so each site's :class:`RoutePlan` folds
+        them into its query projection once. The adapter's keys and values are linear in the
+        routed mixture, ``(sum_n alpha_n V_n) W = sum_n alpha_n (V_n W)``, so each (site,
+        candidate) pair is projected once (58 pairs at full size) and mixed per step in the
+        D_a-wide space; where alpha is fixed the mixture itself is formed here. Same
+        function, up to float rounding.
         """
+        state.adapter_mask = attention_mask(state.vlm_mask)
         for site in self.sites:
             if site.router is None:
                 continue
-            if site.router.uses_query:
+            keys = None
+            if site.router.uses_query and site.router.num_candidates > 1:
                 pooled = torch.stack([state.pooled_bank[h] for h in site.boundaries], dim=1)
-                state.keys[site.layer] = site.router.candidate_keys(pooled)
-            pairs = [torch.cat(site.adapter.project_context(state.bank[h]), dim=-1) for h in site.boundaries]
-            state.projected[site.layer] = torch.stack(pairs, dim=1)
+                keys = site.router.candidate_keys(pooled)
+            anchor = state.bank[site.boundaries[0]]
+            plan = site.router.plan(anchor.shape[0], anchor.device, keys)
+            candidates = torch.stack([state.bank[h] for h in site.boundaries], dim=1)
+            projected = site.adapter.project_context_heads(candidates)  # [B, K, 2, H, T_v, d_h]
+            state.plans[site.layer] = plan
+            state.projected[site.layer] = (
+                mix_candidates(plan.alpha, projected) if plan.alpha is not None else projected
+            )
 
     def adapt(self, site: PI05RouteSite, suffix: Tensor, state: RouteState) -> Tensor:
         """Step 1: routed VLM mixture through the cross-attention adapter (residual)."""
         if site.router is None:
             return suffix
-        if site.layer in state.projected:
-            alpha = site.router.route_weights(
-                suffix, action_init=state.action_init, keys=state.keys.get(site.layer)
-            )
-            keys, values = mix_candidates(alpha, state.projected[site.layer]).chunk(2, dim=-1)
-            update = site.adapter.attend(suffix, keys, values, state.vlm_mask)
-            out = suffix + update.to(suffix.dtype)
+        plan = state.plans.get(site.layer)
+        if plan is not None:  # inference cache
+            alpha = plan.weights(suffix, state.action_init)
+            kv = state.projected[site.layer]
+            kv = kv if plan.alpha is not None else mix_candidates(alpha, kv)
+            out = site.adapter.attend_residual(suffix, kv, state.adapter_mask)
         else:
             candidates = [state.bank[h] for h in site.boundaries]
             pooled = (

@@ -32,7 +32,7 @@ from torch import Tensor, nn
 from transformers.models.auto import CONFIG_MAPPING
 
 from lerobot_layerroute.checkpoints import load_routed_state_dict
-from lerobot_layerroute.policies.common import RoutingRecording, pop_hub_kwargs
+from lerobot_layerroute.policies.common import RoutingRecording, compiled_method, pop_hub_kwargs
 from lerobot_layerroute.presets import BackboneSpec
 from lerobot_layerroute.routing import RoutingRecorder
 
@@ -123,6 +123,10 @@ class PI05LayerRoutePytorch(PI05Pytorch):
             self.time_mlp_in = nn.Linear(width, width)
             self.time_mlp_out = nn.Linear(width, width)
             self.gradient_checkpointing_enabled = False
+            if config.compile_model:  # what LeRobot's PI05Pytorch does at full size
+                torch.set_float32_matmul_precision("high")
+                self.sample_actions = torch.compile(self.sample_actions, mode=config.compile_mode)
+                self.forward = torch.compile(self.forward, mode=config.compile_mode)
         # Router and reread stay in float32 (their logits/softmaxes are float32 anyway);
         # the adapter's four matrices follow the backbone dtype.
         self.layerroute = PI05LayerRoute(config.routing, spec, adapter_heads=config.adapter_heads)
@@ -279,8 +283,11 @@ class PI05LayerRoutePytorch(PI05Pytorch):
             shape = (tokens.shape[0], self.config.chunk_size, self.config.max_action_dim)
             noise = self.sample_noise(shape, tokens.device)
         prefix = self.encode_prefix(images, img_masks, tokens, masks)
+        step = self.denoise_step_routed
+        if self.config.compile_denoise_step:
+            step = compiled_method(self, "denoise_step_routed", self.config.compile_mode)
         return euler_integrate(
-            lambda x_t, t: self.denoise_step_routed(prefix, x_t, t),
+            lambda x_t, t: step(prefix, x_t, t),
             noise,
             num_steps,
             rtc_processor=self.rtc_processor,

@@ -69,8 +69,13 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
     scheduler_reference_steps: int = 30_000
     scheduler_min_lr: float = 1e-7
 
-    #: Project the router keys once per observation (shared by every denoising step).
+    #: Inference: prepare each router site's plan (keys folded into the query projection,
+    #: or the fixed alpha and mixture) once per observation for every denoising step.
     inference_cache: bool = True
+    #: Inference: ``torch.compile`` the DiT velocity of each denoising step (static shapes);
+    #: the VLM stays eager. ``compile_mode`` is passed to ``torch.compile``.
+    compile_denoise_step: bool = False
+    compile_mode: str = "default"
     #: With ``dit_width`` != the VLM width, project the cached VLM states to the DiT width.
     project_vlm: bool = False
 

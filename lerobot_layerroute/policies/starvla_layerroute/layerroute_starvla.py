@@ -24,10 +24,12 @@ from lerobot_layerroute.routing import (
     ActionMemory,
     ActionStateReread,
     LayerMixtureRouter,
+    RoutePlan,
     RoutingConfig,
     RoutingRecorder,
-    masked_mean,
+    masked_mean_stacked,
     mix_candidates,
+    plan_sites,
     reread_memory_layers,
 )
 
@@ -55,6 +57,9 @@ class VLMContext:
     keys: dict[int, Tensor] = field(default_factory=dict)  # router site (block) -> [B, K, d_sel]
     pooled: Tensor | None = None  # [B, K, D_v] mask-aware pooled candidates
     stacked: Tensor | None = None  # [B, K, T_v, D_v] the router candidates, stacked once
+    #: Inference only: each cross block's route plan, and the mixture itself where alpha is fixed.
+    plans: dict[int, RoutePlan] = field(default_factory=dict)
+    mixtures: dict[int, Tensor] = field(default_factory=dict)
 
 
 class StarVLALayerRoute(nn.Module):
@@ -98,22 +103,34 @@ class StarVLALayerRoute(nn.Module):
     def reread_sources(self, block: int) -> list[int]:
         return reread_memory_layers(sorted(self.retained), block)
 
-    def prepare(self, states: dict[int, Tensor], mask: Tensor, cache_keys: bool = True) -> VLMContext:
+    def prepare(
+        self, states: dict[int, Tensor], mask: Tensor, cache_keys: bool = True, inference: bool = False
+    ) -> VLMContext:
         """Pool the candidates and project the router keys once per observation.
 
         The keys depend on the VLM states only, so all denoising steps share them;
         ``cache_keys=False`` recomputes them at every site call (the direct computation).
+        With ``inference`` (and the cache) each cross block also gets its
+        :class:`~lerobot_layerroute.routing.RoutePlan`: keys folded into the query
+        projection, or the fixed alpha and its mixture for rules that ignore the action state.
         """
         context = VLMContext(states=states, mask=mask)
-        if self.routing.router:
-            context.stacked = torch.stack([states[n] for n in self.routing.vlm_layers], dim=1)
-        if self.routing.router and self.routing.route in QUERY_ROUTES:
-            context.pooled = torch.stack(
-                [masked_mean(states[n], mask) for n in self.routing.vlm_layers], dim=1
-            )
-            if cache_keys:
-                for b in self.cross_blocks:
-                    context.keys[b] = self.routers[str(b)].candidate_keys(context.pooled)
+        if not self.routing.router:
+            return context
+        context.stacked = torch.stack([states[n] for n in self.routing.vlm_layers], dim=1)
+        if self.routing.route in QUERY_ROUTES:
+            context.pooled = masked_mean_stacked(context.stacked, mask)
+        if cache_keys and inference:
+            routers = [self.routers[str(b)] for b in self.cross_blocks]
+            batch, device = context.stacked.shape[0], context.stacked.device
+            plans = plan_sites(routers, batch, device, context.pooled)
+            for b, plan in zip(self.cross_blocks, plans, strict=True):
+                context.plans[b] = plan
+                if plan.alpha is not None:
+                    context.mixtures[b] = mix_candidates(plan.alpha, context.stacked)
+        elif cache_keys and context.pooled is not None:
+            for b in self.cross_blocks:
+                context.keys[b] = self.routers[str(b)].candidate_keys(context.pooled)
         return context
 
     def run(
@@ -152,6 +169,11 @@ class StarVLALayerRoute(nn.Module):
         return a
 
     def _route(self, block: int, a: Tensor, a_init: Tensor, context: VLMContext) -> tuple[Tensor, Tensor]:
+        plan = context.plans.get(block)
+        if plan is not None:  # inference: one batched matrix-vector product, softmax, one mix
+            alpha = plan.weights(a, a_init)
+            mixture = context.mixtures.get(block)
+            return (mix_candidates(alpha, context.stacked) if mixture is None else mixture), alpha
         router: LayerMixtureRouter = self.routers[str(block)]
         alpha = router.route_weights(
             a, action_init=a_init, pooled_v=context.pooled, keys=context.keys.get(block)

@@ -21,7 +21,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
 from lerobot_layerroute.checkpoints import load_routed_state_dict
-from lerobot_layerroute.policies.common import RoutingRecording, pop_hub_kwargs
+from lerobot_layerroute.policies.common import RoutingRecording, compiled_method, pop_hub_kwargs
 from lerobot_layerroute.routing import RoutingRecorder
 
 from .backbone import build_vlm
@@ -70,7 +70,7 @@ class StarVLALayerRoutePytorch(nn.Module):
         self.time_dist = torch.distributions.Beta(config.time_beta_alpha, config.time_beta_beta)
         self.recorder: RoutingRecorder | None = None
 
-    def encode(self, images: list[list[Tensor]], instructions: list[str]):
+    def encode(self, images: list[list[Tensor]], instructions: list[str], inference: bool = False):
         """Run the VLM once: cached states per layer and the valid-token mask."""
         inputs = self.vlm.prepare_inputs(images, instructions)
         out = self.vlm(**inputs.to(self.head.future_tokens.weight.device))
@@ -79,7 +79,9 @@ class StarVLALayerRoutePytorch(nn.Module):
             states = {n: self.vlm_proj(v.to(self.vlm_proj.weight.dtype)) for n, v in states.items()}
         dtype = self.head.future_tokens.weight.dtype
         states = {n: v.to(dtype) for n, v in states.items()}
-        return self.route.prepare(states, out.mask, cache_keys=self.config.inference_cache)
+        return self.route.prepare(
+            states, out.mask, cache_keys=self.config.inference_cache, inference=inference
+        )
 
     def velocity(self, context, x_t: Tensor, t_discrete: Tensor, state: Tensor | None) -> Tensor:
         a, temb = self.head.embed(x_t, t_discrete, state)
@@ -111,18 +113,21 @@ class StarVLALayerRoutePytorch(nn.Module):
     @torch.no_grad()
     def sample_actions(self, images, instructions, state, noise: Tensor | None = None) -> Tensor:
         """Forward-Euler integration from noise (t = 0) to actions (t = 1)."""
-        context = self.encode(images, instructions)
+        context = self.encode(images, instructions, inference=True)
         batch = len(instructions)
         if noise is None:
             shape = (batch, self.config.chunk_size, self.head.action_dim)
             noise = torch.randn(shape, device=self.head.future_tokens.weight.device)
         x = noise
+        velocity = self.velocity
+        if self.config.compile_denoise_step:
+            velocity = compiled_method(self, "velocity", self.config.compile_mode)
         steps = self.config.num_inference_steps
         for k in range(steps):
             t_discrete = torch.full(
                 (batch,), int(k / steps * self.head.spec.timestep_buckets), device=x.device
             )
-            x = x + self.velocity(context, x, t_discrete, state) / steps
+            x = x + velocity(context, x, t_discrete, state) / steps
         return x
 
 
