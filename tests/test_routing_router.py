@@ -532,26 +532,6 @@ def test_mix_of_stacked_candidates_equals_the_sum(trailing):
     torch.testing.assert_close(mix_candidates(torch.ones(B, 1), stacked[:, :1]), stacked[:, 0])
 
 
-@pytest.mark.parametrize("route", ROUTE_RULES)
-def test_plans_of_sites_sharing_candidates_equal_the_per_site_plans(route):
-    """plan_sites (batched keys and folded queries of all sites) = each site's own plan."""
-    from lerobot_layerroute.routing import plan_sites
-
-    routers = [randomise(build(route, randomised=False), seed=s) for s in range(3)]
-    for r in routers:
-        if r.uses_query:
-            with torch.no_grad():
-                r.norm_a.bias.normal_()
-                r.norm_v.bias.normal_()
-    action, a_init, cands = make_inputs()
-    pooled = torch.stack([ref_pool(v, None) for v in cands], dim=1)
-    plans = plan_sites(routers, B, action.device, pooled if routers[0].uses_query else None)
-    for router, plan in zip(routers, plans, strict=True):
-        with torch.no_grad():
-            expected = expected_alpha(router, action, a_init, cands)
-            torch.testing.assert_close(plan.weights(action, a_init), expected, atol=ATOL, rtol=0)
-
-
 def test_masked_mean_of_a_stack_is_per_candidate():
     from lerobot_layerroute.routing import masked_mean_stacked
 

@@ -12,7 +12,7 @@ from .memory import (
 from .pooling import masked_mean, masked_mean_stacked
 from .recorder import RoutingPass, RoutingRecorder
 from .reread import ActionMemory, ActionStateReread
-from .router import LayerMixtureRouter, RoutePlan, forced_route_weights, mix_candidates, plan_sites
+from .router import LayerMixtureRouter, RoutePlan, forced_route_weights, mix_candidates
 
 __all__ = [
     "FORCED_GROUPS",
@@ -35,6 +35,5 @@ __all__ = [
     "mix_candidates",
     "online_causal_boundaries",
     "output_boundary",
-    "plan_sites",
     "reread_memory_layers",
 ]

@@ -29,7 +29,6 @@ from lerobot_layerroute.routing import (
     RoutingRecorder,
     masked_mean_stacked,
     mix_candidates,
-    plan_sites,
     reread_memory_layers,
 )
 
@@ -120,17 +119,15 @@ class StarVLALayerRoute(nn.Module):
         context.stacked = torch.stack([states[n] for n in self.routing.vlm_layers], dim=1)
         if self.routing.route in QUERY_ROUTES:
             context.pooled = masked_mean_stacked(context.stacked, mask)
-        if cache_keys and inference:
-            routers = [self.routers[str(b)] for b in self.cross_blocks]
-            batch, device = context.stacked.shape[0], context.stacked.device
-            plans = plan_sites(routers, batch, device, context.pooled)
-            for b, plan in zip(self.cross_blocks, plans, strict=True):
-                context.plans[b] = plan
-                if plan.alpha is not None:
-                    context.mixtures[b] = mix_candidates(plan.alpha, context.stacked)
-        elif cache_keys and context.pooled is not None:
+        if cache_keys and context.pooled is not None:
             for b in self.cross_blocks:
                 context.keys[b] = self.routers[str(b)].candidate_keys(context.pooled)
+        if cache_keys and inference:
+            batch, device = context.stacked.shape[0], context.stacked.device
+            for b in self.cross_blocks:
+                context.plans[b] = plan = self.routers[str(b)].plan(batch, device, context.keys.get(b))
+                if plan.alpha is not None:
+                    context.mixtures[b] = mix_candidates(plan.alpha, context.stacked)
         return context
 
     def run(
