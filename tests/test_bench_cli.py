@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 
 from lerobot_layerroute.bench.cli import main
 
@@ -54,4 +55,51 @@ def test_bench_latency_tiny_runs(capsys):
     )
     assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
     assert all(r["inference_median_ms"] > 0 for r in rows)
-    assert rows[0]["inference_ratio_to_static"] == 1.0
+    assert rows[0]["inference_ratio_to_static"] == 1.0 and rows[0]["inference_mean_ratio_to_static"] == 1.0
+
+
+def test_bench_latency_records_its_settings(capsys):
+    previous = torch.get_num_threads()
+    try:
+        rows = _rows(
+            capsys,
+            [
+                "latency",
+                "--policy",
+                "starvla",
+                "--warmup",
+                "1",
+                "--iters",
+                "1",
+                "--train-iters",
+                "1",
+                "--threads",
+                "1",
+            ],
+        )
+    finally:
+        torch.set_num_threads(previous)
+    assert all(r["threads"] == 1 and r["compile"] is False and r["inference_cache"] for r in rows)
+    assert "inductor_cpp_wrapper" not in rows[0]
+
+
+@pytest.mark.slow
+def test_bench_latency_compiled_variants(capsys):
+    rows = _rows(
+        capsys,
+        [
+            "latency",
+            "--policy",
+            "starvla",
+            "--warmup",
+            "2",
+            "--iters",
+            "2",
+            "--train-iters",
+            "1",
+            "--compile",
+        ],
+    )
+    assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
+    assert all(r["compile"] is True and r["inference_median_ms"] > 0 for r in rows)
+    assert isinstance(rows[0]["inductor_cpp_wrapper"], bool)

@@ -87,6 +87,10 @@ def run_latency(args: argparse.Namespace) -> list[dict]:
         "compile": args.compile,
         "threads": torch.get_num_threads(),
     }
+    if args.compile:
+        import torch._inductor.config as inductor_config
+
+        settings["inductor_cpp_wrapper"] = bool(inductor_config.cpp_wrapper)  # TORCHINDUCTOR_CPP_WRAPPER=1
     return [{**settings, **r} for r in rows]
 
 

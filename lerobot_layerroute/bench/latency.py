@@ -3,11 +3,15 @@
 Protocol of the paper (App. "Reporting Conventions"): batch size 1, 50 warm-up inferences
 then 100 timed ones; we report the median (and mean) of the timed runs. All variants are
 built in one process from the same base weights (the routed ones add their LayerRoute
-parameters), and timed in interleaved rounds so that machine load affects them alike.
+parameters), and timed in interleaved rounds so that machine load affects them alike;
+Python's cyclic GC is paused during the timed inferences. ``--compile`` compiles every
+variant's denoising step alike.
 """
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import statistics
 import tempfile
 import time
@@ -40,6 +44,10 @@ class Timing:
             out["inference_ratio_to_static"] = out["inference_median_ms"] / statistics.median(
                 reference.inference_ms
             )
+            # the paper reports the mean of the timed runs
+            out["inference_mean_ratio_to_static"] = out["inference_mean_ms"] / statistics.fmean(
+                reference.inference_ms
+            )
             if self.train_ms:
                 out["train_ratio_to_static"] = out["train_step_median_ms"] / statistics.median(
                     reference.train_ms
@@ -57,6 +65,19 @@ def _share_base_weights(source: nn.Module, target: nn.Module, routing_prefix: st
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+@contextlib.contextmanager
+def _gc_paused():
+    """Collect once, then keep Python's cyclic GC out of the timed runs (as ``timeit`` does)."""
+    gc.collect()
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _time(fn: Callable[[], object], device: torch.device) -> float:
@@ -202,9 +223,10 @@ def measure_latency(
         for _ in tqdm(range(warmup), desc="warm-up", disable=not progress):
             for p in policies.values():
                 p.predict_action_chunk(batch)
-        for _ in tqdm(range(iters), desc="inference", disable=not progress):
-            for v, p in policies.items():  # interleaved: load drifts hit every variant alike
-                timings[v].inference_ms.append(_time(lambda p=p: p.predict_action_chunk(batch), dev))
+        with _gc_paused():
+            for _ in tqdm(range(iters), desc="inference", disable=not progress):
+                for v, p in policies.items():  # interleaved: load drifts hit every variant alike
+                    timings[v].inference_ms.append(_time(lambda p=p: p.predict_action_chunk(batch), dev))
     for p in policies.values():
         p.train()
     for i in tqdm(range(train_iters + 3), desc="train step", disable=not progress):

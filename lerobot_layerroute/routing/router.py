@@ -56,8 +56,8 @@ class RoutePlan:
         l = <W_q (w * x^ + b), k_n> / sqrt(d_sel) = (M x^)_n + c_n,
         M_n = (k_n^T W_q) * w / sqrt(d_sel),  c_n = k_n^T W_q b / sqrt(d_sel),
 
-    one batched matrix-vector product per site and step replaces LN, two projections and
-    the dot products.
+    one batched matrix-vector product per site and step replaces the LayerNorm affine, the
+    query projection and the K dot products.
     """
 
     alpha: Tensor | None = None  # [B, K] float32, fixed over the denoising steps
