@@ -274,8 +274,17 @@ def test_compiled_denoise_step_gives_the_eager_actions(tiny_qwen_vl_dir):
     policy = tiny_policy(tiny_qwen_vl_dir)
     randomize_routing(policy)
     noise = torch.randn(2, CHUNK, ACTION_DIM)
-    eager = policy.predict_action_chunk(make_batch(), noise=noise)
+    with policy.record_routing() as eager_rec:
+        eager = policy.predict_action_chunk(make_batch(), noise=noise)
     policy.config.compile_denoise_step = True
-    compiled = policy.predict_action_chunk(make_batch(), noise=noise)
+    with policy.record_routing() as compiled_rec:  # recording works inside the compiled step
+        compiled = policy.predict_action_chunk(make_batch(), noise=noise)
     assert (type(policy.model), "velocity", policy.config.compile_mode) in common._COMPILED
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
+    assert len(compiled_rec.passes) == len(eager_rec.passes) == policy.config.num_inference_steps
+    for a, b in zip(eager_rec.passes, compiled_rec.passes, strict=True):
+        assert a.alpha.keys() == b.alpha.keys() and a.rho.keys() == b.rho.keys()
+        for site in a.alpha:
+            torch.testing.assert_close(b.alpha[site], a.alpha[site], rtol=1e-4, atol=1e-5)
+        for site in a.rho:
+            torch.testing.assert_close(b.rho[site], a.rho[site], rtol=1e-4, atol=1e-5)
