@@ -45,8 +45,9 @@ def compiled_method(module: nn.Module, name: str, mode: str) -> Callable[..., An
     """``module.<name>`` under ``torch.compile`` (static shapes), bound to ``module``.
 
     The compiled function is built once per class, method and mode and kept outside the
-    module, so policies still pickle, deep-copy and ``save_pretrained`` as before; dynamo
-    guards tell instances apart.
+    module, so policies still pickle, deep-copy and ``save_pretrained`` as before. Dynamo
+    guards tell instances apart: each policy instance compiles once (up to
+    ``torch._dynamo.config.recompile_limit`` instances per process, then it runs eagerly).
     """
     key = (type(module), name, mode)
     if key not in _COMPILED:
