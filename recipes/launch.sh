@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Shared launcher of the paper-run scripts in recipes/runs/ (sourced by them).
+# Shared launcher of the paper-run scripts in recipes/runs/ (sourced by them): layerroute_launch
+# and paper_run, which holds the settings of every paper run.
 #
 #   layerroute_launch RECIPE ARG...
 #     runs  accelerate launch --config_file recipes/RECIPE $ACCELERATE_ARGS \
@@ -29,4 +30,55 @@ layerroute_launch() {
     return 0
   fi
   exec "${cmd[@]}"
+}
+
+# paper_run BENCHMARK POLICY_TYPE SEED [ARG...]
+#   One paper run (§5.1, App. "Training configuration"): the benchmark fixes the steps and
+#   the default dataset, the policy type the recipe (pi05: DDP, StarVLA: DeepSpeed ZeRO-2)
+#   and its own flags; optimizer and schedule are the policy's preset. Every run: 8 GPUs x
+#   micro-batch 32 x accumulation 1 = global batch 256. ARGs come last, so they win.
+#   Environment: DATASET_REPO_ID, DATASET_ROOT, OUTPUT_ROOT, RECIPE, WANDB_MODE,
+#     PRETRAINED_PATH (pi05 base weights).
+paper_run() {
+  local benchmark="$1" policy="$2" seed="$3"
+  shift 3
+  local steps dataset recipe
+  case "$benchmark" in
+    libero) steps=30000 dataset=HuggingFaceVLA/libero ;;                  # 4 suites, 1,693 trajectories
+    simplerenv) steps=40000 dataset=local/simplerenv_bridge_fractal ;;  # Bridge + RT-1/Fractal
+    robocasa_gr1) steps=100000 dataset=local/robocasa_gr1_24tasks ;;    # 24 GR1 tasks
+    *) echo "paper_run: unknown benchmark '$benchmark' (libero, simplerenv, robocasa_gr1)" >&2; return 2 ;;
+  esac
+  local -a policy_args
+  case "$policy" in
+    pi05_layerroute)
+      recipe=accelerate/ddp_8gpu.yaml
+      policy_args=("--policy.pretrained_path=${PRETRAINED_PATH:-lerobot/pi05_base}"
+                   --policy.gradient_checkpointing=true) ;;
+    starvla_layerroute)
+      recipe=accelerate/deepspeed_zero2_8gpu.yaml
+      policy_args=() ;;
+    *) echo "paper_run: unknown policy type '$policy' (pi05_layerroute, starvla_layerroute)" >&2; return 2 ;;
+  esac
+  local run="${benchmark}_${policy}_seed${seed}"
+  layerroute_launch "${RECIPE:-$recipe}" \
+    "--policy.type=$policy" \
+    "${policy_args[@]}" \
+    --policy.push_to_hub=false \
+    "--dataset.repo_id=${DATASET_REPO_ID:-$dataset}" \
+    ${DATASET_ROOT:+"--dataset.root=$DATASET_ROOT"} \
+    "--steps=$steps" \
+    --batch_size=32 \
+    --trainer.global_batch_size=256 \
+    "--seed=$seed" \
+    --num_workers=8 \
+    --log_freq=100 \
+    --save_freq=5000 \
+    --trainer.keep_last_checkpoints=3 \
+    --wandb.enable=true \
+    --wandb.project=layerroute \
+    "--wandb.mode=${WANDB_MODE:-online}" \
+    "--job_name=$run" \
+    "--output_dir=${OUTPUT_ROOT:-outputs/paper}/$run" \
+    "$@"
 }
