@@ -533,14 +533,12 @@ def test_mix_of_stacked_candidates_equals_the_sum(trailing):
 
 
 def test_masked_mean_of_a_stack_is_per_candidate():
-    from lerobot_layerroute.routing import masked_mean_stacked
-
     _, _, cands = make_inputs()
     mask = torch.ones(B, T_V, dtype=torch.bool)
     mask[0, 3:] = False
     stacked = torch.stack(cands, dim=1)
     for m in (mask, None):
         expected = torch.stack([ref_pool(v, m) for v in cands], dim=1)
-        torch.testing.assert_close(masked_mean_stacked(stacked, m), expected, atol=ATOL, rtol=ATOL)
+        torch.testing.assert_close(masked_mean(stacked, m), expected, atol=ATOL, rtol=ATOL)
     with pytest.raises(ValueError, match="mask shape"):
-        masked_mean_stacked(stacked, mask[:, :-1])
+        masked_mean(stacked, mask[:, :-1])

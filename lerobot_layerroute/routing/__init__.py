@@ -9,7 +9,7 @@ from .memory import (
     output_boundary,
     reread_memory_layers,
 )
-from .pooling import masked_mean, masked_mean_stacked
+from .pooling import masked_mean
 from .recorder import RoutingPass, RoutingRecorder
 from .reread import ActionMemory, ActionStateReread
 from .router import LayerMixtureRouter, RoutePlan, forced_route_weights, mix_candidates
@@ -31,7 +31,6 @@ __all__ = [
     "fixed_boundaries",
     "forced_route_weights",
     "masked_mean",
-    "masked_mean_stacked",
     "mix_candidates",
     "online_causal_boundaries",
     "output_boundary",

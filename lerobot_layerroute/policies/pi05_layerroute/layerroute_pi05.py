@@ -148,9 +148,8 @@ class PI05LayerRoute(nn.Module):
             if site.router.uses_query and site.router.num_candidates > 1:
                 pooled = torch.stack([state.pooled_bank[h] for h in site.boundaries], dim=1)
                 keys = site.router.candidate_keys(pooled)
-            anchor = state.bank[site.boundaries[0]]
-            plan = site.router.plan(anchor.shape[0], anchor.device, keys)
             candidates = torch.stack([state.bank[h] for h in site.boundaries], dim=1)
+            plan = site.router.plan(candidates.shape[0], candidates.device, keys)
             projected = site.adapter.project_context_heads(candidates)  # [B, K, 2, H, T_v, d_h]
             state.plans[site.layer] = plan
             state.projected[site.layer] = (

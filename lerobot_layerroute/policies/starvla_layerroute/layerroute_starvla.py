@@ -27,7 +27,7 @@ from lerobot_layerroute.routing import (
     RoutePlan,
     RoutingConfig,
     RoutingRecorder,
-    masked_mean_stacked,
+    masked_mean,
     mix_candidates,
     reread_memory_layers,
 )
@@ -118,7 +118,7 @@ class StarVLALayerRoute(nn.Module):
             return context
         context.stacked = torch.stack([states[n] for n in self.routing.vlm_layers], dim=1)
         if self.routing.route in QUERY_ROUTES:
-            context.pooled = masked_mean_stacked(context.stacked, mask)
+            context.pooled = masked_mean(context.stacked, mask)
         if cache_keys and context.pooled is not None:
             for b in self.cross_blocks:
                 context.keys[b] = self.routers[str(b)].candidate_keys(context.pooled)
