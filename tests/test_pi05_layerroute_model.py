@@ -12,6 +12,7 @@ from pi05_utils import (
     tiny_config,
     tiny_policy,
 )
+from routing_utils import assert_same_routing
 
 from lerobot_layerroute.policies.pi05_layerroute.configuration_pi05_layerroute import PI05LayerRouteConfig
 from lerobot_layerroute.policies.pi05_layerroute.layerroute_pi05 import PI05LayerRoute
@@ -79,11 +80,8 @@ def test_training_and_inference_paths_route_identically(route, reread):
         step = model.denoise_step_routed(prefix, x_t, t)
     torch.testing.assert_close(joint, step, rtol=1e-4, atol=1e-5)
     train_pass, infer_pass = rec.passes
-    assert train_pass.alpha.keys() == infer_pass.alpha.keys() and len(train_pass.alpha) == 6
-    for site, alpha in train_pass.alpha.items():
-        torch.testing.assert_close(alpha, infer_pass.alpha[site], rtol=1e-4, atol=1e-6)
-    for site, rho in train_pass.rho.items():
-        torch.testing.assert_close(rho, infer_pass.rho[site], rtol=1e-4, atol=1e-6)
+    assert len(train_pass.alpha) == 6
+    assert_same_routing([infer_pass], [train_pass], rtol=1e-4, atol=1e-6)
 
 
 # Hand-written from App. "Online memory in pi0.5": stored after [2,5,8,11,14,17]; before layer l
@@ -318,12 +316,7 @@ def test_inference_cache_gives_the_direct_computation(route, pad_tokens):
         cached = policy.model.sample_actions(*inputs, noise=noise.clone())
     assert direct_projections == []  # no per-step projection of a T_v x D_v mixture
     torch.testing.assert_close(cached, direct, rtol=1e-5, atol=1e-5)
-    for a, b in zip(direct_rec.passes, cached_rec.passes, strict=True):
-        assert a.alpha.keys() == b.alpha.keys() and a.rho.keys() == b.rho.keys()
-        for site in a.alpha:
-            torch.testing.assert_close(a.alpha[site], b.alpha[site], rtol=1e-5, atol=1e-6)
-        for site in a.rho:
-            torch.testing.assert_close(a.rho[site], b.rho[site], rtol=1e-5, atol=1e-6)
+    assert_same_routing(cached_rec.passes, direct_rec.passes, rtol=1e-5, atol=1e-6)
 
 
 def test_compiled_denoise_step_gives_the_eager_actions():

@@ -7,6 +7,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
+from routing_utils import assert_same_routing
 from starvla_utils import ACTION_DIM, CHUNK, make_batch, randomize_routing, tiny_config, tiny_policy
 
 from lerobot_layerroute.policies.starvla_layerroute.dit import cross_block_indices, is_cross_block
@@ -260,12 +261,7 @@ def test_inference_cache_gives_the_direct_computation(tiny_qwen_vl_dir, route):
     with policy.record_routing() as cached_rec:
         cached = policy.predict_action_chunk(make_batch(), noise=noise)
     torch.testing.assert_close(cached, direct, rtol=1e-5, atol=1e-5)
-    for a, b in zip(direct_rec.passes, cached_rec.passes, strict=True):
-        assert a.alpha.keys() == b.alpha.keys() and len(a.alpha) > 0
-        for site in a.alpha:
-            torch.testing.assert_close(a.alpha[site], b.alpha[site], rtol=1e-5, atol=1e-6)
-        for site in a.rho:
-            torch.testing.assert_close(a.rho[site], b.rho[site], rtol=1e-5, atol=1e-6)
+    assert_same_routing(cached_rec.passes, direct_rec.passes, rtol=1e-5, atol=1e-6)
 
 
 def test_compiled_denoise_step_gives_the_eager_actions(tiny_qwen_vl_dir):
@@ -281,10 +277,5 @@ def test_compiled_denoise_step_gives_the_eager_actions(tiny_qwen_vl_dir):
         compiled = policy.predict_action_chunk(make_batch(), noise=noise)
     assert (type(policy.model), "velocity", policy.config.compile_mode) in common._COMPILED
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
-    assert len(compiled_rec.passes) == len(eager_rec.passes) == policy.config.num_inference_steps
-    for a, b in zip(eager_rec.passes, compiled_rec.passes, strict=True):
-        assert a.alpha.keys() == b.alpha.keys() and a.rho.keys() == b.rho.keys()
-        for site in a.alpha:
-            torch.testing.assert_close(b.alpha[site], a.alpha[site], rtol=1e-4, atol=1e-5)
-        for site in a.rho:
-            torch.testing.assert_close(b.rho[site], a.rho[site], rtol=1e-4, atol=1e-5)
+    assert len(eager_rec.passes) == policy.config.num_inference_steps
+    assert_same_routing(compiled_rec.passes, eager_rec.passes, rtol=1e-4, atol=1e-5)
