@@ -11,8 +11,9 @@ import time
 from pathlib import Path
 
 import pytest
+from training_utils import LossRecorder, tiny_train_args
 
-from lerobot_layerroute.training import Callback, ResumeError, Trainer
+from lerobot_layerroute.training import ResumeError, Trainer
 from lerobot_layerroute.training.checkpoint import MANIFEST, checkpoint_problems, resolve_resume_checkpoint
 from lerobot_layerroute.training.cli import parse_config, prepare_resume_args
 
@@ -40,36 +41,7 @@ sys.exit(main(sys.argv[1:], callbacks=[HangInSave()]))
 
 
 def tiny_args(tokenizer_dir: Path, dataset, output_dir: Path) -> list[str]:
-    return [
-        "--policy.type=pi05_layerroute",
-        "--policy.preset=tiny",
-        f"--policy.tokenizer_name={tokenizer_dir}",
-        "--policy.tokenizer_max_length=48",
-        "--policy.chunk_size=10",
-        "--policy.n_action_steps=10",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--wandb.enable=false",
-        f"--dataset.repo_id={dataset.repo_id}",
-        f"--dataset.root={dataset.root}",
-        "--steps=6",
-        "--batch_size=2",
-        "--save_freq=2",
-        "--log_freq=1",
-        "--num_workers=0",
-        "--seed=7",
-        f"--output_dir={output_dir}",
-        "--trainer.progress_bar=false",
-        "--trainer.keep_last_checkpoints=2",
-    ]
-
-
-class LossRecorder(Callback):
-    def __init__(self) -> None:
-        self.losses: dict[int, float] = {}
-
-    def on_train_batch_end(self, trainer, metrics):
-        self.losses[trainer.step] = float(metrics["loss"])
+    return tiny_train_args(tokenizer_dir, dataset, output_dir, extra=["--trainer.keep_last_checkpoints=2"])
 
 
 def test_kill_9_during_a_save_leaves_the_previous_checkpoint_loadable(

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from training_utils import tiny_train_args
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes" / "accelerate"
@@ -113,28 +114,8 @@ def _env(probe_dir: Path) -> dict[str, str]:
 def _args(
     tokenizer_dir: Path, dataset, output_dir: Path, recipe: Path, steps: int, save_freq: int
 ) -> list[str]:
-    return [
-        "--policy.type=pi05_layerroute",
-        "--policy.preset=tiny",
-        f"--policy.tokenizer_name={tokenizer_dir}",
-        "--policy.tokenizer_max_length=48",
-        "--policy.chunk_size=10",
-        "--policy.n_action_steps=10",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--wandb.enable=false",
-        f"--dataset.repo_id={dataset.repo_id}",
-        f"--dataset.root={dataset.root}",
-        f"--steps={steps}",
-        "--batch_size=2",
-        f"--save_freq={save_freq}",
-        "--log_freq=1",
-        "--num_workers=0",
-        "--seed=7",
-        f"--output_dir={output_dir}",
-        f"--trainer.recipe={recipe}",
-        "--trainer.progress_bar=false",
-    ]
+    extra = [f"--trainer.recipe={recipe}"]
+    return tiny_train_args(tokenizer_dir, dataset, output_dir, steps=steps, save_freq=save_freq, extra=extra)
 
 
 def launch(tmp: Path, name: str, recipe: Path, args: list[str]) -> list[dict]:

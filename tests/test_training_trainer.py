@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from training_utils import LossRecorder, tiny_train_args
 
-from lerobot_layerroute.training import Callback, Trainer
+from lerobot_layerroute.training import Trainer
 from lerobot_layerroute.training.checkpoint import MANIFEST, checkpoint_problems
 from lerobot_layerroute.training.cli import parse_config, prepare_resume_args
 
@@ -22,38 +23,14 @@ STEPS = 6
 
 
 def tiny_args(tokenizer_dir: Path, dataset, output_dir: Path, *, seed: int = 7, extra=()) -> list[str]:
-    return [
-        "--policy.type=pi05_layerroute",
-        "--policy.preset=tiny",
-        f"--policy.tokenizer_name={tokenizer_dir}",
-        "--policy.tokenizer_max_length=48",
-        "--policy.chunk_size=10",
-        "--policy.n_action_steps=10",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--policy.optimizer_routing_lr=1e-4",
-        "--wandb.enable=false",
-        f"--dataset.repo_id={dataset.repo_id}",
-        f"--dataset.root={dataset.root}",
-        f"--steps={STEPS}",
-        "--batch_size=2",
-        "--save_freq=2",
-        "--log_freq=1",
-        "--num_workers=0",
-        f"--seed={seed}",
-        f"--output_dir={output_dir}",
-        "--trainer.progress_bar=false",
-        "--trainer.keep_last_checkpoints=2",
-        *extra,
-    ]
-
-
-class LossRecorder(Callback):
-    def __init__(self) -> None:
-        self.losses: dict[int, float] = {}
-
-    def on_train_batch_end(self, trainer, metrics):
-        self.losses[trainer.step] = float(metrics["loss"])
+    return tiny_train_args(
+        tokenizer_dir,
+        dataset,
+        output_dir,
+        steps=STEPS,
+        seed=seed,
+        extra=["--policy.optimizer_routing_lr=1e-4", "--trainer.keep_last_checkpoints=2", *extra],
+    )
 
 
 def fit(args: list[str]) -> tuple[Trainer, dict[int, float]]:
