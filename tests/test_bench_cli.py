@@ -31,6 +31,10 @@ def test_bench_flops_routed_inference_within_goal(capsys, policy, goal):
             + ", ".join(f"{v} {r['inference_ratio_to_static']:.4f}" for v, r in rows.items())
         )
     assert 1.0 < rows["full"]["inference_ratio_to_static"] <= goal
+    # every routed module launches operators of its own, the reread on top of the router
+    ops = [rows[v]["inference_ops"] for v in ("static", "router-only", "full")]
+    assert ops[0] < ops[1] < ops[2] and rows["static"]["inference_ops_ratio_to_static"] == 1.0
+    assert rows["static"]["train_step_ops"] < rows["full"]["train_step_ops"]
 
 
 def test_pi05_inference_cache_cuts_the_adapter_flops(capsys):
@@ -47,6 +51,8 @@ def test_pi05_inference_cache_cuts_the_adapter_flops(capsys):
     assert before["full"]["inference_ratio_to_static"] > 1.25
     assert added_before / added_after > 1.7
     assert after["full"]["train_step_tflop"] == before["full"]["train_step_tflop"]  # training untouched
+    assert after["full"]["inference_ops"] < before["full"]["inference_ops"]  # fewer operators too
+    assert after["full"]["train_step_ops"] == before["full"]["train_step_ops"]
 
 
 def test_bench_latency_tiny_runs(capsys):

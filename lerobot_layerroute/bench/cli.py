@@ -60,6 +60,9 @@ def run_flops(policy: str, inference_cache: bool) -> list[dict]:
             "train_step_tflop": r.train_step / 1e12,
             "inference_ratio_to_static": r.inference / static.inference,
             "train_ratio_to_static": r.train_step / static.train_step,
+            "inference_ops": r.inference_ops,
+            "inference_ops_ratio_to_static": r.inference_ops / static.inference_ops,
+            "train_step_ops": r.train_step_ops,
             **{k: val / 1e12 for k, val in r.extra.items()},
         }
         for v, r in results.items()
@@ -99,7 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     for name, help_text in (
         ("params", "parameter overhead at full size (meta device)"),
-        ("flops", "FLOPs of one inference and one training step at full size (meta device)"),
+        (
+            "flops",
+            "FLOPs and kernel-launching operators of one inference and one training step "
+            "at full size (meta device)",
+        ),
         ("latency", "median inference / training-step time, same weights, one process"),
     ):
         p = sub.add_parser(name, help=help_text)

@@ -1,8 +1,10 @@
-"""FLOPs of one inference and one training step, counted on the ``meta`` device.
+"""FLOPs and operator counts of one inference and one training step, on the ``meta`` device.
 
 ``torch.utils.flop_counter.FlopCounterMode`` counts the matmul/attention FLOPs of the
 real forward code on meta tensors (no weights allocated), so the figures are
-machine-independent and cheap enough for CI. Protocol (pi0.5): two 224x224 cameras, a
+machine-independent and cheap enough for CI. The same runs count the kernel-launching
+operators (:class:`~lerobot_layerroute.bench.op_count.OpCounterMode`), the figure that
+bounds latency at batch 1. Protocol (pi0.5): two 224x224 cameras, a
 200-token prompt, 10 Euler steps, batch 1. StarVLA-pi: the action head with LayerRoute on
 the cached VLM states plus the VLM forward, 4 Euler steps.
 """
@@ -16,6 +18,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from lerobot_layerroute.routing import RoutingConfig
 
+from .op_count import OpCounterMode
 from .params import VARIANTS
 
 
@@ -25,13 +28,21 @@ class FlopCount:
     inference: int
     train_step: int
     extra: dict[str, int]
+    inference_ops: int = 0  # kernel-launching ATen operators of one eager inference
+    train_step_ops: int = 0
 
 
-def _count(fn) -> int:
-    mode = FlopCounterMode(display=False)
-    with mode:
+def _count(fn) -> tuple[int, int]:
+    """(FLOPs, kernel-launching operators) of one call of ``fn``."""
+    flops, ops = FlopCounterMode(display=False), OpCounterMode()
+    with flops, ops:
         fn()
-    return mode.get_total_flops()
+    return flops.get_total_flops(), ops.total
+
+
+def _flop_count(variant: str, inference, train_step, extra: dict[str, int]) -> FlopCount:
+    (inference_flops, inference_ops), (train_flops, train_ops) = _count(inference), _count(train_step)
+    return FlopCount(variant, inference_flops, train_flops, extra, inference_ops, train_ops)
 
 
 def pi05_flops(
@@ -70,7 +81,7 @@ def pi05_flops(
         loss = model.forward(images, img_masks, tokens, masks, noise, noise, time).mean()
         loss.backward()
 
-    return FlopCount(variant, _count(inference), _count(train_step), {})
+    return _flop_count(variant, inference, train_step, {})
 
 
 def starvla_flops(
@@ -125,6 +136,4 @@ def starvla_flops(
 
     vision_params = sum(p.numel() for p in vlm.model.visual.parameters())
     patches = 2 * (224 // spec.vlm.patch_size) ** 2  # two 224x224 views
-    return FlopCount(
-        variant, _count(inference), _count(train_step), {"vision_tower_2x": 2 * vision_params * patches}
-    )
+    return _flop_count(variant, inference, train_step, {"vision_tower_2x": 2 * vision_params * patches})

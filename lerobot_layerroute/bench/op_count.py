@@ -1,0 +1,64 @@
+"""Count the compute operators an eager forward dispatches (a proxy for kernel launches).
+
+At batch 1 a policy's latency is set less by its FLOPs than by how many small kernels
+it runs: each costs a launch on a GPU and a dispatch on a CPU. :class:`OpCounterMode`
+counts, at the ATen level, every operator that produces new data; views and aliases
+(``view``, ``transpose``, ``slice``, ``detach``, ...) and bare allocations (``empty``)
+launch no kernel and are not counted. It runs on ``meta`` tensors, so full-size models
+are counted without weights, on any machine.
+
+The count is of eager execution as dispatched on ``meta``: a composite operator counts as
+its decomposition (``rms_norm`` as five operators, as it runs on the CPU; some backends
+have fused kernels for a few of them), and ``torch.compile`` fuses pointwise operators,
+so a compiled step launches fewer kernels than counted here.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+#: Operators that allocate without writing (no kernel) and metadata-only operators.
+_NO_KERNEL = frozenset(
+    {
+        torch.ops.aten.empty.memory_format,
+        torch.ops.aten.empty_strided.default,
+        torch.ops.aten.empty_like.default,
+        torch.ops.aten.new_empty.default,
+        torch.ops.aten.new_empty_strided.default,
+        torch.ops.aten.lift_fresh.default,
+        torch.ops.aten._unsafe_view.default,  # a view whose schema does not say so
+        torch.ops.aten.sym_size.int,
+        torch.ops.aten.sym_stride.int,
+        torch.ops.aten.sym_numel.default,
+        torch.ops.aten.sym_storage_offset.default,
+    }
+)
+
+
+def launches_kernel(func: torch._ops.OpOverload) -> bool:
+    """False for views/aliases (every output aliases an input, none written) and allocations."""
+    if func in _NO_KERNEL:
+        return False
+    returns = func._schema.returns
+    aliases = [r.alias_info for r in returns]
+    return not (returns and all(a is not None and not a.is_write for a in aliases))
+
+
+class OpCounterMode(TorchDispatchMode):
+    """Counts the kernel-launching ATen operators run inside the ``with`` block, by name."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counts: Counter[str] = Counter()
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if launches_kernel(func):
+            self.counts[func.overloadpacket.__name__] += 1
+        return func(*args, **(kwargs or {}))

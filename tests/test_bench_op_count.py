@@ -1,0 +1,40 @@
+"""``OpCounterMode`` counts the operators that launch kernels, not views or allocations."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from lerobot_layerroute.bench.op_count import OpCounterMode, launches_kernel
+
+
+def test_views_and_allocations_are_not_counted():
+    x = torch.randn(2, 5, 8, device="meta")
+    with OpCounterMode() as mode:
+        x.transpose(1, 2)[:, :1].unsqueeze(0).detach()
+        x.view(10, 8).reshape(2, 40)
+        torch.empty(3, 4, device="meta")
+    assert mode.total == 0, mode.counts
+
+
+def test_compute_in_place_and_copies_are_counted_by_name():
+    x = torch.randn(2, 5, 8, device="meta")
+    w = torch.randn(8, 8, device="meta")
+    with OpCounterMode() as mode:
+        x.transpose(1, 2).contiguous()  # a copy
+        F.linear(x, w)  # mm (the flattening views are free)
+        x.add_(1)  # in place
+        torch.softmax(x, dim=-1)
+        torch.cat([x, x], dim=0)
+    assert mode.counts == {"clone": 1, "mm": 1, "add_": 1, "_softmax": 1, "cat": 1}
+    assert mode.total == 5
+
+
+def test_each_eager_operator_counts_once():
+    x = torch.randn(2, 5, 8)
+    with OpCounterMode() as mode:
+        x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + 1e-6)  # RMS normalisation, unfused
+    assert mode.counts == {"pow": 1, "mean": 1, "add": 1, "rsqrt": 1, "mul": 1}
+    assert launches_kernel(torch.ops.aten.mm.default)
+    assert not launches_kernel(torch.ops.aten.view.default)
+    assert not launches_kernel(torch.ops.aten._unsafe_view.default)
