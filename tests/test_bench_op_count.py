@@ -38,3 +38,15 @@ def test_each_eager_operator_counts_once():
     assert launches_kernel(torch.ops.aten.mm.default)
     assert not launches_kernel(torch.ops.aten.view.default)
     assert not launches_kernel(torch.ops.aten._unsafe_view.default)
+
+
+def test_attention_counts_once_on_every_device():
+    counts = []
+    for device in ("cpu", "meta"):  # one fused kernel on the CPU; decomposed on meta
+        q, k, v = (torch.randn(1, 2, n, 4, device=device) for n in (3, 5, 5))
+        mask = torch.ones(1, 1, 1, 5, dtype=torch.bool, device=device)
+        with OpCounterMode() as mode:
+            F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+            q.mul(2)
+        counts.append(dict(mode.counts))
+    assert counts[0] == counts[1] == {"scaled_dot_product_attention": 1, "mul": 1}

@@ -8,9 +8,10 @@ launch no kernel and are not counted. It runs on ``meta`` tensors, so full-size 
 are counted without weights, on any machine.
 
 The count is of eager execution as dispatched on ``meta``: a composite operator counts as
-its decomposition (``rms_norm`` as five operators, as it runs on the CPU; some backends
-have fused kernels for a few of them), and ``torch.compile`` fuses pointwise operators,
-so a compiled step launches fewer kernels than counted here.
+its decomposition (``rms_norm`` as five operators, as it runs on the CPU), except the
+functions in :data:`FUSED_FUNCTIONS`, one fused kernel on the CPU and CUDA that ``meta``
+runs decomposed, which count once. ``torch.compile`` fuses pointwise operators, so a
+compiled step launches fewer kernels than counted here.
 """
 
 from __future__ import annotations
@@ -18,7 +19,12 @@ from __future__ import annotations
 from collections import Counter
 
 import torch
+import torch.nn.functional as F
+from torch.overrides import TorchFunctionMode
 from torch.utils._python_dispatch import TorchDispatchMode
+
+#: Functions that run as one fused kernel on the CPU and CUDA (``meta`` decomposes them).
+FUSED_FUNCTIONS = {F.scaled_dot_product_attention: "scaled_dot_product_attention"}
 
 #: Operators that allocate without writing (no kernel) and metadata-only operators.
 _NO_KERNEL = frozenset(
@@ -53,12 +59,43 @@ class OpCounterMode(TorchDispatchMode):
     def __init__(self) -> None:
         super().__init__()
         self.counts: Counter[str] = Counter()
+        self._inside_fused = 0
+        self._functions = _FusedFunctionCounter(self)
 
     @property
     def total(self) -> int:
         return sum(self.counts.values())
 
+    def __enter__(self):
+        self._functions.__enter__()
+        return super().__enter__()
+
+    def __exit__(self, *exc):
+        try:
+            return super().__exit__(*exc)
+        finally:
+            self._functions.__exit__(*exc)
+
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        if launches_kernel(func):
+        if not self._inside_fused and launches_kernel(func):
             self.counts[func.overloadpacket.__name__] += 1
         return func(*args, **(kwargs or {}))
+
+
+class _FusedFunctionCounter(TorchFunctionMode):
+    """Counts each call of a :data:`FUSED_FUNCTIONS` entry once, not the operators inside it."""
+
+    def __init__(self, counter: OpCounterMode) -> None:
+        super().__init__()
+        self.counter = counter
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        name = FUSED_FUNCTIONS.get(func)
+        if name is None or self.counter._inside_fused:
+            return func(*args, **(kwargs or {}))
+        self.counter.counts[name] += 1
+        self.counter._inside_fused += 1
+        try:
+            return func(*args, **(kwargs or {}))
+        finally:
+            self.counter._inside_fused -= 1
