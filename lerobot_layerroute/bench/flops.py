@@ -3,9 +3,9 @@
 ``torch.utils.flop_counter.FlopCounterMode`` counts the matmul/attention FLOPs of the
 real forward code on meta tensors (no weights allocated), so the figures are
 machine-independent and cheap enough for CI. The same runs count the kernel-launching
-operators (:class:`~lerobot_layerroute.bench.op_count.OpCounterMode`), the figure that
-bounds latency at batch 1. Protocol (pi0.5): two 224x224 cameras, a
-200-token prompt, 10 Euler steps, batch 1. StarVLA-pi: the action head with LayerRoute on
+operators (:class:`~lerobot_layerroute.bench.op_count.OpCounterMode`), a proxy for
+latency at batch 1, where each small kernel costs a launch. Protocol (pi0.5): two 224x224
+cameras, a 200-token prompt, 10 Euler steps, batch 1. StarVLA-pi: the action head with LayerRoute on
 the cached VLM states plus the VLM forward, 4 Euler steps.
 """
 
@@ -28,8 +28,8 @@ class FlopCount:
     inference: int
     train_step: int
     extra: dict[str, int]
-    inference_ops: int = 0  # kernel-launching ATen operators of one eager inference
-    train_step_ops: int = 0
+    inference_ops: int  # kernel-launching ATen operators of one eager inference
+    train_step_ops: int
 
 
 def _count(fn) -> tuple[int, int]:
