@@ -15,6 +15,12 @@ def _rows(capsys, argv):
     return [json.loads(line) for line in capsys.readouterr().out.strip().splitlines()]
 
 
+def _latency_rows(capsys, policy: str, *extra: str, warmup: int = 1, iters: int = 1):
+    """``bench latency`` at the tiny preset with a few runs (one training step)."""
+    argv = ["latency", "--policy", policy, "--warmup", str(warmup), "--iters", str(iters)]
+    return _rows(capsys, [*argv, "--train-iters", "1", *extra])
+
+
 def test_bench_params_prints_one_line_per_variant(capsys):
     rows = _rows(capsys, ["params", "--policy", "starvla"])
     assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
@@ -56,9 +62,7 @@ def test_pi05_inference_cache_cuts_the_adapter_flops(capsys):
 
 
 def test_bench_latency_tiny_runs(capsys):
-    rows = _rows(
-        capsys, ["latency", "--policy", "pi05", "--warmup", "1", "--iters", "2", "--train-iters", "1"]
-    )
+    rows = _latency_rows(capsys, "pi05", iters=2)
     assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
     assert all(r["inference_median_ms"] > 0 for r in rows)
     assert rows[0]["inference_ratio_to_static"] == 1.0 and rows[0]["inference_mean_ratio_to_static"] == 1.0
@@ -67,22 +71,7 @@ def test_bench_latency_tiny_runs(capsys):
 def test_bench_latency_records_its_settings(capsys):
     previous = torch.get_num_threads()
     try:
-        rows = _rows(
-            capsys,
-            [
-                "latency",
-                "--policy",
-                "starvla",
-                "--warmup",
-                "1",
-                "--iters",
-                "1",
-                "--train-iters",
-                "1",
-                "--threads",
-                "1",
-            ],
-        )
+        rows = _latency_rows(capsys, "starvla", "--threads", "1")
     finally:
         torch.set_num_threads(previous)
     assert all(r["threads"] == 1 and r["compile"] is False and r["inference_cache"] for r in rows)
@@ -91,21 +80,7 @@ def test_bench_latency_records_its_settings(capsys):
 
 @pytest.mark.slow
 def test_bench_latency_compiled_variants(capsys):
-    rows = _rows(
-        capsys,
-        [
-            "latency",
-            "--policy",
-            "starvla",
-            "--warmup",
-            "2",
-            "--iters",
-            "2",
-            "--train-iters",
-            "1",
-            "--compile",
-        ],
-    )
+    rows = _latency_rows(capsys, "starvla", "--compile", warmup=2, iters=2)
     assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
     assert all(r["compile"] is True and r["inference_median_ms"] > 0 for r in rows)
     assert isinstance(rows[0]["inductor_cpp_wrapper"], bool)

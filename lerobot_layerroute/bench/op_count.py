@@ -34,7 +34,6 @@ _NO_KERNEL = frozenset(
         torch.ops.aten.empty_like.default,
         torch.ops.aten.new_empty.default,
         torch.ops.aten.new_empty_strided.default,
-        torch.ops.aten.lift_fresh.default,
         torch.ops.aten._unsafe_view.default,  # a view whose schema does not say so
         torch.ops.aten.sym_size.int,
         torch.ops.aten.sym_stride.int,
