@@ -7,15 +7,16 @@
    proportional controller, about 11 frames per episode; the state without its velocity
    terms, ``--env.state_velocities=false``),
 3. saves the untrained initialisation of a tiny ``pi05_layerroute`` with the dataset's
-   normalisation (:func:`save_initial_checkpoint`), the baseline,
+   normalisation (:func:`lerobot_layerroute.testing.save_initial_checkpoint`), the baseline,
 4. trains ``pi05_layerroute`` (``preset=tiny``, chunk 5, 1500 steps of 32, lr 1e-3) with the
    unmodified ``lerobot-train``,
 5. evaluates both checkpoints with the unmodified ``lerobot-eval --env.type=gymnasium_robotics
    --env.task=FetchReach-v4`` on the same 20 seeds (3 actions executed per chunk),
 6. records the router's depth weights on dataset frames and plots the routing heatmap
-   (:func:`routing_heatmap`),
+   (:func:`routing_heatmap`, through :mod:`lerobot_layerroute.diagnostics.analyze`),
 
-streaming the commands' output, then prints both success rates, the wall time and the
+one function per stage (:func:`main` calls them in turn), streaming the commands' output
+(:mod:`lerobot_layerroute.testing.commands`), then prints both success rates, the wall time and the
 heatmap path (also written to ``demo_summary.json``). Every process runs with one torch
 thread (``--num-threads``). Everything lives under ``--output-dir`` (default
 ``outputs/demo``), whose sub-folders are replaced on each run.
@@ -29,17 +30,26 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shutil
-import subprocess
 import sys
-import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-#: Default ``repo_id`` of :func:`lerobot_train_command` (the PushT dataset of the CLI tests).
-DATASET_REPO_ID = "local/pusht"
+from lerobot_layerroute.testing import (
+    OFFLINE_ENV,
+    lerobot_eval_command,
+    lerobot_train_command,
+    parse_losses,
+    run_streaming,
+    subprocess_env,
+)
+
+if TYPE_CHECKING:
+    from lerobot_layerroute.envs.record import RecordSummary
+
 #: The task the demo learns.
 DEMO_TASK = "FetchReach-v4"
 #: Demo settings, chosen so that ``make demo`` ends in under 20 minutes on 2 CPU cores.
@@ -57,233 +67,55 @@ DEFAULTS = {
     "eval_episodes": 20,
     "eval_batch_size": 5,
     "num_threads": 1,
+    # ``--seed`` of lerobot-train and lerobot-eval (``--seed`` of the demo seeds the recording).
+    "lerobot_seed": 1000,
+    "num_workers": 0,
+    "heatmap_frames": 32,
 }
 #: ``--env.*`` flags of the demo's environment, for recording and evaluation alike: the Fetch
 #: state without its velocity terms (behaviour cloning from velocities learns to continue
 #: the current motion instead of heading for the goal).
 DEMO_ENV_FLAGS = {"state_velocities": False}
-
-#: Environment of the ``lerobot-*`` subprocesses: no Hub, software EGL for MuJoCo.
-OFFLINE_ENV = {
-    "HF_HUB_OFFLINE": "1",
-    "HF_DATASETS_OFFLINE": "1",
-    "MUJOCO_GL": "egl",
-    "TOKENIZERS_PARALLELISM": "false",
-}
-
-_LOSS_RE = re.compile(
-    r"\bloss:\s*([-+]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][-+]?\d+)?|nan|inf|-inf)", re.IGNORECASE
-)
+#: Sub-folders of ``--output-dir`` that each run replaces.
+STAGE_DIRS = ("tokenizer", "dataset", "untrained", "train", "eval_untrained", "eval_trained")
 
 
-def lerobot_executable(name: str) -> str:
-    """The console script ``name`` of the running interpreter's environment."""
-    candidate = Path(sys.executable).parent / name
-    if candidate.exists():
-        return str(candidate)
-    found = shutil.which(name)
-    if found is None:
-        raise FileNotFoundError(f"{name} not found next to {sys.executable} nor on PATH.")
-    return found
+class StageError(RuntimeError):
+    """A ``lerobot-*`` subprocess of the demo failed: ``returncode`` is the demo's exit code."""
+
+    def __init__(self, returncode: int, message: str) -> None:
+        super().__init__(message)
+        self.returncode = returncode
 
 
-def subprocess_env(extra: Mapping[str, str] | None = None) -> dict[str, str]:
-    env = dict(os.environ)
-    env.update(OFFLINE_ENV)
-    if extra:
-        env.update(extra)
-    return env
+@dataclass
+class DemoRun:
+    """Paths and settings shared by the demo's stages, and what the stages measured."""
 
+    args: argparse.Namespace
+    out: Path
+    repo_id: str
+    #: Environment of the ``lerobot-*`` subprocesses (offline, ``--num-threads`` threads).
+    env: dict[str, str]
+    started: float
+    timings: dict[str, float] = field(default_factory=dict)
 
-def lerobot_train_command(
-    *,
-    dataset_root: Path,
-    tokenizer_dir: Path,
-    output_dir: Path,
-    steps: int,
-    batch_size: int,
-    repo_id: str = DATASET_REPO_ID,
-    chunk_size: int = 10,
-    n_action_steps: int = 10,
-    tokenizer_max_length: int = 48,
-    log_freq: int = 10,
-    num_workers: int = 0,
-    seed: int = 1000,
-    extra_args: Sequence[str] = (),
-) -> list[str]:
-    """The ``lerobot-train`` command line for a tiny ``pi05_layerroute`` on CPU."""
-    return [
-        lerobot_executable("lerobot-train"),
-        "--policy.type=pi05_layerroute",
-        "--policy.preset=tiny",
-        f"--policy.tokenizer_name={tokenizer_dir}",
-        f"--policy.tokenizer_max_length={tokenizer_max_length}",
-        f"--policy.chunk_size={chunk_size}",
-        f"--policy.n_action_steps={n_action_steps}",
-        "--policy.device=cpu",
-        "--policy.push_to_hub=false",
-        "--wandb.enable=false",
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={dataset_root}",
-        f"--steps={steps}",
-        f"--batch_size={batch_size}",
-        f"--save_freq={steps}",
-        f"--log_freq={log_freq}",
-        f"--num_workers={num_workers}",
-        f"--seed={seed}",
-        f"--output_dir={output_dir}",
-        *extra_args,
-    ]
+    def dir(self, name: str) -> Path:
+        return self.out / name
 
+    @property
+    def checkpoint(self) -> Path:
+        """The trained ``pretrained_model`` directory of ``lerobot-train``."""
+        return self.dir("train") / "checkpoints" / "last" / "pretrained_model"
 
-def lerobot_eval_command(
-    *,
-    policy_path: Path,
-    output_dir: Path,
-    n_episodes: int = 2,
-    episode_length: int | None = None,
-    seed: int = 1000,
-    env_type: str = "pusht",
-    env_args: Sequence[str] = (),
-    batch_size: int = 1,
-) -> list[str]:
-    """The ``lerobot-eval --env.type=<env_type>`` command line for a saved checkpoint on CPU.
+    def policy_config(self) -> dict[str, int]:
+        """The ``pi05_layerroute`` fields of the untrained and the trained checkpoint alike."""
+        return {k: DEFAULTS[k] for k in ("chunk_size", "n_action_steps", "tokenizer_max_length")}
 
-    ``env_args`` are extra ``--env.*`` flags (e.g. ``["--env.task=FetchReach-v4"]``).
-    """
-    cmd = [
-        lerobot_executable("lerobot-eval"),
-        f"--policy.path={policy_path}",
-        f"--env.type={env_type}",
-        *env_args,
-        f"--eval.n_episodes={n_episodes}",
-        f"--eval.batch_size={batch_size}",
-        "--policy.device=cpu",
-        f"--seed={seed}",
-        f"--output_dir={output_dir}",
-    ]
-    if episode_length is not None:
-        cmd.append(f"--env.episode_length={episode_length}")
-    return cmd
-
-
-def save_initial_checkpoint(
-    out_dir: Path,
-    *,
-    dataset_root: Path,
-    repo_id: str,
-    tokenizer_dir: Path,
-    seed: int = 1000,
-    policy_type: str = "pi05_layerroute",
-    **config: object,
-) -> Path:
-    """Write an *untrained* tiny checkpoint of ``policy_type`` for the dataset at ``dataset_root``.
-
-    The policy is built as ``lerobot-train`` builds it (``make_policy`` with the dataset's
-    metadata after ``set_seed(seed)``), with processors holding the dataset's normalisation
-    statistics, and saved like a ``pretrained_model`` directory, so ``lerobot-eval
-    --policy.path=out_dir`` evaluates the policy before any training step. ``config`` holds
-    extra config fields (``chunk_size``, ``max_state_dim``, ...); ``tokenizer_dir`` is the
-    ``tokenizer_name`` (for ``starvla_layerroute``: a tiny Qwen-VL processor directory).
-    """
-    from lerobot.configs import PreTrainedConfig
-    from lerobot.datasets import LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_policy, make_pre_post_processors
-    from lerobot.utils.random_utils import set_seed
-
-    import lerobot_layerroute.plugin  # noqa: F401  (registers both policy types)
-
-    meta = LeRobotDatasetMetadata(repo_id, root=dataset_root)
-    config_cls = PreTrainedConfig.get_choice_class(policy_type)
-    cfg = config_cls(
-        preset="tiny", tokenizer_name=str(tokenizer_dir), device="cpu", push_to_hub=False, **config
-    )
-    set_seed(seed)
-    policy = make_policy(cfg, ds_meta=meta)
-    preprocessor, postprocessor = make_pre_post_processors(cfg, dataset_stats=meta.stats)
-    out_dir = Path(out_dir)
-    policy.save_pretrained(out_dir)
-    preprocessor.save_pretrained(out_dir)
-    postprocessor.save_pretrained(out_dir)
-    return out_dir
-
-
-class _NoiseFilter:
-    """Drops torchcodec's multi-screen 'cannot load libtorchcodec' traceback (no FFmpeg here)."""
-
-    def __init__(self) -> None:
-        self.skipping = False
-
-    def keep(self, line: str) -> bool:
-        if "Could not load libtorchcodec" in line:
-            self.skipping = True
-        if self.skipping:
-            if "[end of libtorchcodec loading traceback]" in line:
-                self.skipping = False
-            return False
-        return True
-
-
-def run_streaming(
-    cmd: Sequence[str],
-    *,
-    env: Mapping[str, str] | None = None,
-    timeout: float | None = None,
-    log_path: Path | None = None,
-    echo: bool = True,
-) -> tuple[int, str]:
-    """Run ``cmd``, echo its merged stdout/stderr line by line, return (returncode, output).
-
-    The full, unfiltered output is also written to ``log_path`` when given. On timeout the
-    process is killed and :class:`subprocess.TimeoutExpired` is raised with the output so far.
-    """
-    lines: list[str] = []
-    noise = _NoiseFilter()
-    timed_out = threading.Event()
-    log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115
-    try:
-        with subprocess.Popen(
-            list(cmd),
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            errors="replace",
-            bufsize=1,
-            env=dict(env) if env is not None else None,
-        ) as proc:
-
-            def _kill() -> None:
-                timed_out.set()
-                proc.kill()
-
-            watchdog = threading.Timer(timeout, _kill) if timeout is not None else None
-            if watchdog is not None:
-                watchdog.daemon = True
-                watchdog.start()
-            try:
-                assert proc.stdout is not None
-                for line in proc.stdout:
-                    lines.append(line)
-                    if log is not None:
-                        log.write(line)
-                    if echo and noise.keep(line):
-                        sys.stdout.write(line)
-                        sys.stdout.flush()
-                returncode = proc.wait()
-            finally:
-                if watchdog is not None:
-                    watchdog.cancel()
-    finally:
-        if log is not None:
-            log.close()
-    if timed_out.is_set():
-        raise subprocess.TimeoutExpired(list(cmd), timeout, output="".join(lines))
-    return returncode, "".join(lines)
-
-
-def parse_losses(output: str) -> list[float]:
-    """The ``loss:`` values of LeRobot's training log lines, in order."""
-    return [float(m.group(1)) for m in _LOSS_RE.finditer(output)]
+    def env_args(self) -> list[str]:
+        """The ``--env.*`` flags of ``lerobot-eval`` (the recording's environment)."""
+        flags = [f"--env.task={self.args.task}"]
+        return flags + [f"--env.{k}={str(v).lower()}" for k, v in DEMO_ENV_FLAGS.items()]
 
 
 def routing_heatmap(
@@ -292,49 +124,41 @@ def routing_heatmap(
     dataset_root: Path,
     repo_id: str,
     out_path: Path,
-    num_samples: int = 32,
+    num_samples: int = DEFAULTS["heatmap_frames"],
     suite: str = DEMO_TASK,
 ) -> tuple[Path, str]:
     """Plot the router's depth weights of ``checkpoint`` on ``num_samples`` dataset frames.
 
-    Runs ``predict_action_chunk`` inside ``policy.record_routing()`` on evenly spaced frames
-    (preprocessed by the checkpoint's own pipeline), aggregates the alphas of every denoising
-    pass with :func:`~lerobot_layerroute.diagnostics.aggregate_routing` on the pi0.5 layout of
-    the checkpoint's stored VLM layers and writes
+    Loads the policy as LeRobot does (``PreTrainedConfig.from_pretrained`` and
+    ``get_policy_class(config.type)``, any routed policy type), runs ``predict_action_chunk``
+    on evenly spaced frames (preprocessed by the checkpoint's own pipeline) with
+    :func:`~lerobot_layerroute.diagnostics.analyze.collect_weights`, every frame in the one
+    suite ``suite``, aggregates the alphas of every denoising pass with
+    :func:`~lerobot_layerroute.diagnostics.aggregate_routing` on the policy's layout
+    (:func:`~lerobot_layerroute.diagnostics.analyze.layout_for`) and writes
     :func:`~lerobot_layerroute.diagnostics.plot_routing_heatmap`. Returns (png path, summary).
     """
     import torch
+    from lerobot.configs import PreTrainedConfig
     from lerobot.datasets import LeRobotDataset
-    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from torch.utils.data import Subset
 
-    from lerobot_layerroute.diagnostics import (
-        aggregate_routing,
-        pi05_layout,
-        plot_routing_heatmap,
-        weights_from_recorder,
-    )
-    from lerobot_layerroute.policies.pi05_layerroute.configuration_pi05_layerroute import (
-        PI05LayerRouteConfig,
-    )
-    from lerobot_layerroute.policies.pi05_layerroute.modeling_pi05_layerroute import PI05LayerRoutePolicy
+    from lerobot_layerroute.diagnostics import aggregate_routing, plot_routing_heatmap
+    from lerobot_layerroute.diagnostics.analyze import collect_weights, layout_for
+    from lerobot_layerroute.plugin import register_plugins
 
-    cfg = PI05LayerRouteConfig.from_pretrained(str(checkpoint))
-    cfg.device = "cpu"
-    policy = PI05LayerRoutePolicy.from_pretrained(str(checkpoint), config=cfg)
-    policy.eval()
-    preprocessor, _ = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))
+    register_plugins()
+    config = PreTrainedConfig.from_pretrained(str(checkpoint))
+    config.device = "cpu"
+    policy = get_policy_class(config.type).from_pretrained(str(checkpoint), config=config)
+    preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
     dataset = LeRobotDataset(repo_id, root=dataset_root)
-    keys = [*cfg.input_features, "task"]
     indices = torch.linspace(0, len(dataset) - 1, min(num_samples, len(dataset))).long().tolist()
-    frames = [dataset[i] for i in indices]
-    batch = {k: torch.stack([f[k] for f in frames]) for k in keys if k != "task" and k in frames[0]}
-    batch["task"] = [f["task"] for f in frames]
+    one_suite = {suite: {"episodes": range(dataset.meta.total_episodes)}}
     torch.manual_seed(0)
-    with torch.no_grad(), policy.record_routing() as recorder:
-        policy.predict_action_chunk(preprocessor(batch))
-    weights = {suite: weights_from_recorder(recorder)}
-    layout = pi05_layout(cfg.routing.vlm_layers, depth=cfg.backbone_spec.expert.depth)
-    report = aggregate_routing(weights, layout)
+    weights = collect_weights(policy, preprocessor, Subset(dataset, indices), one_suite, progress=False)
+    report = aggregate_routing(weights, layout_for(policy))
     path = plot_routing_heatmap(
         report, out_path, title=f"{suite}: routing over VLM layers ({len(indices)} frames)"
     )
@@ -388,50 +212,49 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return args
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = _parse_args(argv)
+def setup(args: argparse.Namespace) -> DemoRun:
+    """Offline, ``--num-threads`` threads in this process and the subprocesses; fresh sub-folders."""
     os.environ.update(OFFLINE_ENV)  # also for the in-process recording
     threads = {"OMP_NUM_THREADS": str(args.num_threads), "MKL_NUM_THREADS": str(args.num_threads)}
     os.environ.update(threads)
-
-    from lerobot_layerroute.envs import TASKS, GymnasiumRoboticsEnv
-    from lerobot_layerroute.envs.record import RecordConfig, record_dataset
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-
-    t0 = time.monotonic()
+    started = time.monotonic()
     out = args.output_dir.resolve()
-    dirs = {
-        n: out / n for n in ("tokenizer", "dataset", "untrained", "train", "eval_untrained", "eval_trained")
-    }
-    for path in dirs.values():
-        if path.exists():
-            shutil.rmtree(path)
+    for name in STAGE_DIRS:
+        if (out / name).exists():
+            shutil.rmtree(out / name)
     out.mkdir(parents=True, exist_ok=True)
     import torch
 
     torch.set_num_threads(args.num_threads)
-    env_cfg = GymnasiumRoboticsEnv(task=args.task, **DEMO_ENV_FLAGS)
     repo_id = "local/" + args.task.lower().replace("-", "_")
-    policy_cfg = {
-        "chunk_size": DEFAULTS["chunk_size"],
-        "n_action_steps": DEFAULTS["n_action_steps"],
-        "tokenizer_max_length": DEFAULTS["tokenizer_max_length"],
-    }
-    timings: dict[str, float] = {}
+    return DemoRun(args=args, out=out, repo_id=repo_id, env=subprocess_env(threads), started=started)
 
-    print(f"[demo] building the tiny tokenizer in {dirs['tokenizer']}", flush=True)
-    build_tiny_tokenizer(dirs["tokenizer"], texts=sorted({spec.instruction for spec in TASKS.values()}))
 
+def build_tokenizer(run: DemoRun) -> Path:
+    """Stage 1: the tiny tokenizer, holding the words of every task's instruction."""
+    from lerobot_layerroute.testing import build_tiny_tokenizer
+    from lerobot_layerroute.testing.datasets import gymnasium_robotics_instructions
+
+    print(f"[demo] building the tiny tokenizer in {run.dir('tokenizer')}", flush=True)
+    return build_tiny_tokenizer(run.dir("tokenizer"), texts=gymnasium_robotics_instructions())
+
+
+def record(run: DemoRun) -> RecordSummary:
+    """Stage 2: the scripted expert's episodes; returns the recording's summary."""
+    from lerobot_layerroute.envs import GymnasiumRoboticsEnv
+    from lerobot_layerroute.envs.record import RecordConfig, record_dataset
+
+    args = run.args
     print(
-        f"[demo] recording {args.episodes} scripted-expert {args.task} episodes into {dirs['dataset']}",
+        f"[demo] recording {args.episodes} scripted-expert {args.task} episodes into {run.dir('dataset')}",
         flush=True,
     )
     t = time.monotonic()
     _, summary = record_dataset(
         RecordConfig(
-            env=env_cfg,
-            root=dirs["dataset"],
-            repo_id=repo_id,
+            env=GymnasiumRoboticsEnv(task=args.task, **DEMO_ENV_FLAGS),
+            root=run.dir("dataset"),
+            repo_id=run.repo_id,
             num_episodes=args.episodes,
             seed=args.seed,
             noise=DEFAULTS["record_noise"],
@@ -439,107 +262,148 @@ def main(argv: Sequence[str] | None = None) -> int:
             post_success_steps=DEFAULTS["post_success_steps"],
         )
     )
-    timings["record"] = time.monotonic() - t
+    run.timings["record"] = time.monotonic() - t
     print(f"[demo] dataset: {summary}", flush=True)
+    return summary
 
-    print(f"[demo] saving the untrained initialisation in {dirs['untrained']}", flush=True)
-    save_initial_checkpoint(
-        dirs["untrained"],
-        dataset_root=dirs["dataset"],
-        repo_id=repo_id,
-        tokenizer_dir=dirs["tokenizer"],
-        **policy_cfg,
+
+def save_untrained(run: DemoRun) -> Path:
+    """Stage 3: the untrained initialisation with the dataset's normalisation (the baseline)."""
+    from lerobot_layerroute.testing import save_initial_checkpoint
+
+    print(f"[demo] saving the untrained initialisation in {run.dir('untrained')}", flush=True)
+    return save_initial_checkpoint(
+        run.dir("untrained"),
+        dataset_root=run.dir("dataset"),
+        repo_id=run.repo_id,
+        tokenizer_dir=run.dir("tokenizer"),
+        seed=DEFAULTS["lerobot_seed"],
+        **run.policy_config(),
     )
 
-    env = subprocess_env(threads)
-    train_cmd = lerobot_train_command(
-        dataset_root=dirs["dataset"],
-        tokenizer_dir=dirs["tokenizer"],
-        output_dir=dirs["train"],
+
+def train(run: DemoRun) -> str:
+    """Stage 4: ``lerobot-train``; returns its output (raises :class:`StageError`)."""
+    args = run.args
+    cmd = lerobot_train_command(
+        dataset_root=run.dir("dataset"),
+        tokenizer_dir=run.dir("tokenizer"),
+        output_dir=run.dir("train"),
         steps=args.steps,
         batch_size=args.batch_size,
-        repo_id=repo_id,
+        repo_id=run.repo_id,
         log_freq=max(1, min(50, args.steps // 10)),
+        num_workers=DEFAULTS["num_workers"],
+        seed=DEFAULTS["lerobot_seed"],
         extra_args=[f"--policy.optimizer_lr={args.lr}"],
-        **policy_cfg,
+        **run.policy_config(),
     )
-    print("[demo] $ " + " ".join(train_cmd), flush=True)
+    print("[demo] $ " + " ".join(cmd), flush=True)
+    log = run.out / "train.log"
     t = time.monotonic()
-    rc, train_output = run_streaming(train_cmd, env=env, log_path=out / "train.log")
-    timings["train"] = time.monotonic() - t
+    rc, output = run_streaming(cmd, env=run.env, log_path=log)
+    run.timings["train"] = time.monotonic() - t
     if rc != 0:
-        print(
-            f"[demo] lerobot-train failed with exit code {rc}; full log: {out / 'train.log'}", file=sys.stderr
-        )
-        return rc
-    checkpoint = dirs["train"] / "checkpoints" / "last" / "pretrained_model"
+        raise StageError(rc, f"[demo] lerobot-train failed with exit code {rc}; full log: {log}")
+    return output
 
-    results = {}
-    env_args = [f"--env.task={args.task}"]
-    env_args += [f"--env.{k}={str(v).lower()}" for k, v in DEMO_ENV_FLAGS.items()]
-    for name, policy_path in (("untrained", dirs["untrained"]), ("trained", checkpoint)):
-        eval_cmd = lerobot_eval_command(
-            policy_path=policy_path,
-            output_dir=dirs[f"eval_{name}"],
-            n_episodes=args.eval_episodes,
-            env_type="gymnasium_robotics",
-            env_args=env_args,
-            batch_size=min(args.eval_batch_size, args.eval_episodes),
-        )
-        print("[demo] $ " + " ".join(eval_cmd), flush=True)
-        t = time.monotonic()
-        rc, _ = run_streaming(eval_cmd, env=env, log_path=out / f"eval_{name}.log")
-        timings[f"eval_{name}"] = time.monotonic() - t
-        if rc != 0:
-            log = out / f"eval_{name}.log"
-            print(
-                f"[demo] lerobot-eval ({name}) failed with exit code {rc}; full log: {log}", file=sys.stderr
-            )
-            return rc
-        results[name] = _eval_success(dirs[f"eval_{name}"])
 
+def evaluate(run: DemoRun, name: str, policy_path: Path) -> dict:
+    """Stage 5: ``lerobot-eval`` of one checkpoint; returns ``eval_info.json``'s ``overall``."""
+    args = run.args
+    cmd = lerobot_eval_command(
+        policy_path=policy_path,
+        output_dir=run.dir(f"eval_{name}"),
+        n_episodes=args.eval_episodes,
+        seed=DEFAULTS["lerobot_seed"],
+        env_type="gymnasium_robotics",
+        env_args=run.env_args(),
+        batch_size=min(args.eval_batch_size, args.eval_episodes),
+    )
+    print("[demo] $ " + " ".join(cmd), flush=True)
+    log = run.out / f"eval_{name}.log"
+    t = time.monotonic()
+    rc, _ = run_streaming(cmd, env=run.env, log_path=log)
+    run.timings[f"eval_{name}"] = time.monotonic() - t
+    if rc != 0:
+        raise StageError(rc, f"[demo] lerobot-eval ({name}) failed with exit code {rc}; full log: {log}")
+    return _eval_success(run.dir(f"eval_{name}"))
+
+
+def plot_routing(run: DemoRun) -> tuple[Path, str]:
+    """Stage 6: the trained checkpoint's routing heatmap on dataset frames."""
     print("[demo] recording routing weights on dataset frames", flush=True)
-    heatmap, routing_summary = routing_heatmap(
-        checkpoint,
-        dataset_root=dirs["dataset"],
-        repo_id=repo_id,
-        out_path=out / "routing_heatmap.png",
-        suite=args.task,
+    return routing_heatmap(
+        run.checkpoint,
+        dataset_root=run.dir("dataset"),
+        repo_id=run.repo_id,
+        out_path=run.out / "routing_heatmap.png",
+        suite=run.args.task,
     )
 
-    wall = time.monotonic() - t0
+
+def report(
+    run: DemoRun,
+    recording: RecordSummary,
+    results: dict[str, dict],
+    train_output: str,
+    heatmap: Path,
+    routing_summary: str,
+) -> dict:
+    """Stage 7: write ``demo_summary.json`` and print the results; returns the summary."""
+    args = run.args
+    wall = time.monotonic() - run.started
     losses = parse_losses(train_output)
-    summary_json = {
+    checkpoint = run.checkpoint
+    summary = {
         "task": args.task,
-        "episodes": summary.episodes,
-        "frames": summary.frames,
+        "episodes": recording.episodes,
+        "frames": recording.frames,
         "steps": args.steps,
         "batch_size": args.batch_size,
         "lr": args.lr,
         "eval_episodes": args.eval_episodes,
         "pc_success": {name: r["pc_success"] for name, r in results.items()},
         "loss_first_last": [losses[0], losses[-1]] if losses else None,
-        "seconds": {**timings, "total": wall},
+        "seconds": {**run.timings, "total": wall},
         "checkpoint": str(checkpoint),
         "routing_heatmap": str(heatmap),
     }
-    (out / "demo_summary.json").write_text(json.dumps(summary_json, indent=2))
+    (run.out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
     print(f"\n[demo] done in {wall:.0f} s ({wall / 60:.1f} min)")
     print(
-        f"[demo] dataset:    {dirs['dataset']}  (repo_id={repo_id}, {summary.episodes} episodes, {summary.frames} frames)"
+        f"[demo] dataset:    {run.dir('dataset')}  (repo_id={run.repo_id}, "
+        f"{recording.episodes} episodes, {recording.frames} frames)"
     )
     print(f"[demo] checkpoint: {checkpoint.resolve()}")
     if losses:
         print(f"[demo] train loss: first {losses[0]:.4f}, last {losses[-1]:.4f} ({len(losses)} log lines)")
     print(f"[demo] {args.task} success over {args.eval_episodes} episodes (lerobot-eval):")
     for name in ("untrained", "trained"):
-        r = results[name]
-        print(
-            f"[demo]   {name:>9}: {r['pc_success']:5.1f}%   (eval info: {dirs[f'eval_{name}'] / 'eval_info.json'})"
-        )
+        info = run.dir(f"eval_{name}") / "eval_info.json"
+        print(f"[demo]   {name:>9}: {results[name]['pc_success']:5.1f}%   (eval info: {info})")
     print(f"[demo] routing heatmap: {heatmap}")
-    print(f"[demo] summary: {out / 'demo_summary.json'}")
+    print(f"[demo] summary: {run.out / 'demo_summary.json'}")
     print(routing_summary)
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    run = setup(_parse_args(argv))
+    try:
+        build_tokenizer(run)
+        recording = record(run)
+        untrained = save_untrained(run)
+        train_output = train(run)
+        results = {
+            "untrained": evaluate(run, "untrained", untrained),
+            "trained": evaluate(run, "trained", run.checkpoint),
+        }
+    except StageError as failure:
+        print(failure, file=sys.stderr)
+        return failure.returncode
+    heatmap, routing_summary = plot_routing(run)
+    report(run, recording, results, train_output, heatmap, routing_summary)
     return 0
 
 

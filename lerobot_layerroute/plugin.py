@@ -2,6 +2,20 @@
 
 ``envs``: ``EnvConfig.register_subclass`` (``--env.type=gymnasium_robotics``);
 ``policies``: ``PreTrainedConfig.register_subclass`` for both policy types.
+
+Tools that load checkpoints call :func:`register_plugins` once: it registers this
+package's types and every other installed ``lerobot_policy_*`` / ``lerobot_env_*`` plugin,
+as LeRobot's own CLIs do.
 """
 
+import functools
+
 from . import envs, policies  # noqa: F401
+
+
+@functools.cache
+def register_plugins() -> None:
+    """This package's policy and env types (imported above), then every installed LeRobot plugin."""
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    register_third_party_plugins()

@@ -4,7 +4,7 @@
 #
 #   layerroute_launch RECIPE ARG...
 #     runs  accelerate launch --config_file recipes/RECIPE $ACCELERATE_ARGS \
-#             -m lerobot_layerroute.training.cli --trainer.recipe=recipes/RECIPE ARG...
+#             -m lerobot_layerroute.train --trainer.recipe=recipes/RECIPE ARG...
 #     The trainer reads the same recipe to check the batch arithmetic and the world size.
 #
 #   --dry-run among the ARGs: resolve and print the configuration in this one process
@@ -19,11 +19,11 @@ layerroute_launch() {
   shift
   local -a cmd
   if [[ " $* " == *" --dry-run "* ]]; then
-    cmd=("${PYTHON:-python}" -m lerobot_layerroute.training.cli "--trainer.recipe=$recipe" "$@")
+    cmd=("${PYTHON:-python}" -m lerobot_layerroute.train "--trainer.recipe=$recipe" "$@")
   else
     # shellcheck disable=SC2206  # ACCELERATE_ARGS is a list of words on purpose
     cmd=("${ACCELERATE:-accelerate}" launch --config_file "$recipe" ${ACCELERATE_ARGS:-}
-         -m lerobot_layerroute.training.cli "--trainer.recipe=$recipe" "$@")
+         -m lerobot_layerroute.train "--trainer.recipe=$recipe" "$@")
   fi
   if [[ -n "${LAYERROUTE_PRINT_CMD:-}" ]]; then
     printf '%s\n' "${cmd[@]}"

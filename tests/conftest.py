@@ -1,7 +1,8 @@
-"""Shared fixtures: an offline tiny tokenizer and a small synthetic LeRobot dataset.
+"""Shared fixtures: offline tiny tokenizers, small LeRobot datasets and an untrained checkpoint.
 
-Both are built once per session under pytest's tmp dir with
-:mod:`lerobot_layerroute.testing`; nothing touches the Hugging Face Hub.
+Each is built once per session under pytest's tmp dir with :mod:`lerobot_layerroute.testing`;
+nothing touches the Hugging Face Hub. The PushT/synthetic ones serve the policy and training
+tests; the FetchReach ones (``fetch_*``) serve the env, serving and demo tests.
 """
 
 from __future__ import annotations
@@ -30,6 +31,21 @@ class SyntheticDatasetInfo:
     num_episodes: int
     frames_per_episode: int
     tasks: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class RecordedDatasetInfo:
+    root: Path
+    repo_id: str
+    task: str
+
+
+@dataclass(frozen=True)
+class CheckpointInfo:
+    path: Path
+    dataset: RecordedDatasetInfo
+    chunk_size: int
+    n_action_steps: int
 
 
 @pytest.fixture(scope="session")
@@ -83,3 +99,48 @@ def tiny_qwen_vl_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
         vocab_texts=[*SYNTHETIC_TASKS, PUSHT_TASK],
         save_weights=False,
     )
+
+
+@pytest.fixture(scope="session")
+def fetch_tokenizer_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The tiny tokenizer holding the words of every gymnasium-robotics task's instruction."""
+    from lerobot_layerroute.testing import build_tiny_tokenizer
+    from lerobot_layerroute.testing.datasets import gymnasium_robotics_instructions
+
+    return build_tiny_tokenizer(
+        tmp_path_factory.mktemp("fetch_tokenizer"), texts=gymnasium_robotics_instructions()
+    )
+
+
+@pytest.fixture(scope="session")
+def fetch_reach_dataset(tmp_path_factory: pytest.TempPathFactory) -> RecordedDatasetInfo:
+    """Two scripted-expert ``FetchReach-v4`` episodes (64x64 external camera, 16-value state)."""
+    from lerobot_layerroute.testing.datasets import record_gymnasium_robotics_dataset
+
+    info = RecordedDatasetInfo(
+        root=tmp_path_factory.mktemp("fetch_reach") / "data", repo_id="local/reach", task="FetchReach-v4"
+    )
+    record_gymnasium_robotics_dataset(info.root, task=info.task, repo_id=info.repo_id, num_episodes=2)
+    return info
+
+
+@pytest.fixture(scope="session")
+def fetch_reach_checkpoint(
+    tmp_path_factory: pytest.TempPathFactory,
+    fetch_reach_dataset: RecordedDatasetInfo,
+    fetch_tokenizer_dir: Path,
+) -> CheckpointInfo:
+    """An untrained tiny ``pi05_layerroute`` for :func:`fetch_reach_dataset` (chunk 10, 5 actions executed)."""
+    from lerobot_layerroute.testing import save_initial_checkpoint
+
+    chunk_size, n_action_steps = 10, 5
+    path = save_initial_checkpoint(
+        tmp_path_factory.mktemp("fetch_reach_pi05") / "checkpoint",
+        dataset_root=fetch_reach_dataset.root,
+        repo_id=fetch_reach_dataset.repo_id,
+        tokenizer_dir=fetch_tokenizer_dir,
+        chunk_size=chunk_size,
+        n_action_steps=n_action_steps,
+        tokenizer_max_length=40,
+    )
+    return CheckpointInfo(path, fetch_reach_dataset, chunk_size, n_action_steps)

@@ -53,6 +53,6 @@ def make_batch(batch_size: int = 2, seed: int = 1) -> dict:
 def randomize_routing(policy: StarVLALayerRoutePolicy, std: float = 0.5, seed: int = 3) -> None:
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
-        for name, p in policy.model.route.named_parameters():
+        for name, p in policy.model.layerroute.named_parameters():
             if name.endswith(("q_proj.weight", "query", "beta")) or "norm" in name:
                 p.add_(torch.randn(p.shape, generator=g) * std)

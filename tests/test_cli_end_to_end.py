@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_layerroute.demo import (
+from lerobot_layerroute.testing import (
     lerobot_eval_command,
     lerobot_train_command,
     parse_losses,

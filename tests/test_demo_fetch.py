@@ -11,30 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_layerroute.demo import main, routing_heatmap, save_initial_checkpoint
+from lerobot_layerroute.demo import main, routing_heatmap
 
 TASK = "FetchReach-v4"
 
 
-@pytest.fixture(scope="module")
-def untrained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-    from lerobot_layerroute.testing.datasets import (
-        gymnasium_robotics_instructions,
-        record_gymnasium_robotics_dataset,
-    )
-
-    tmp = tmp_path_factory.mktemp("demo")
-    tokenizer = build_tiny_tokenizer(tmp / "tokenizer", texts=gymnasium_robotics_instructions())
-    record_gymnasium_robotics_dataset(tmp / "data", task=TASK, repo_id="local/reach", num_episodes=2)
-    checkpoint = save_initial_checkpoint(
-        tmp / "untrained", dataset_root=tmp / "data", repo_id="local/reach", tokenizer_dir=tokenizer
-    )
-    return checkpoint, tmp / "data"
-
-
-def test_initial_checkpoint_is_a_pretrained_model_dir(untrained):
-    checkpoint, _ = untrained
+def test_initial_checkpoint_is_a_pretrained_model_dir(fetch_reach_checkpoint):
+    """The untrained checkpoint the demo evaluates as its baseline (``save_initial_checkpoint``)."""
+    checkpoint = fetch_reach_checkpoint.path
     config = json.loads((checkpoint / "config.json").read_text())
     assert config["type"] == "pi05_layerroute" and config["preset"] == "tiny"
     assert {k: v["shape"] for k, v in config["input_features"].items()} == {
@@ -45,10 +29,14 @@ def test_initial_checkpoint_is_a_pretrained_model_dir(untrained):
         assert (checkpoint / name).is_file()
 
 
-def test_routing_heatmap_from_dataset_frames(untrained, tmp_path):
-    checkpoint, data = untrained
+def test_routing_heatmap_from_dataset_frames(fetch_reach_checkpoint, tmp_path):
+    data = fetch_reach_checkpoint.dataset
     path, summary = routing_heatmap(
-        checkpoint, dataset_root=data, repo_id="local/reach", out_path=tmp_path / "heat.png", num_samples=4
+        fetch_reach_checkpoint.path,
+        dataset_root=data.root,
+        repo_id=data.repo_id,
+        out_path=tmp_path / "heat.png",
+        num_samples=4,
     )
     assert path.is_file() and path.stat().st_size > 1000
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -6,16 +6,30 @@ import json
 import time
 
 import numpy as np
+import pytest
 from PIL import Image
-from test_training_trainer import fit, tiny_args
+from test_training_trainer import tiny_args
+from training_utils import LossRecorder
 
 from lerobot_layerroute.diagnostics.callback import RoutingDiagnostics
+from lerobot_layerroute.train import layerroute_callbacks, parse_config
+from lerobot_layerroute.training import Trainer
 from lerobot_layerroute.training.callbacks import default_callbacks
+from lerobot_layerroute.training.cli import prepare_resume_args
+
+
+def fit(args: list[str]) -> tuple[Trainer, dict[int, float]]:
+    """As ``lerobot-layerroute-train`` builds it: the LayerRoute flags' callbacks, then a loss recorder."""
+    recorder = LossRecorder()
+    cfg = parse_config(prepare_resume_args(list(args)))
+    trainer = Trainer(cfg, callbacks=[*layerroute_callbacks(cfg), recorder])
+    trainer.fit()
+    return trainer, recorder.losses
 
 
 def test_callback_logs_routing_scalars_and_heatmaps(tiny_tokenizer_dir, synthetic_dataset, tmp_path):
     out = tmp_path / "run"
-    extra = ["--trainer.routing_diagnostics_freq=2", "--save_freq=100"]
+    extra = ["--routing_diagnostics_freq=2", "--save_freq=100"]
     start = time.perf_counter()
     trainer, losses = fit(tiny_args(tiny_tokenizer_dir, synthetic_dataset, out, extra=extra))
     elapsed_on = time.perf_counter() - start
@@ -51,3 +65,19 @@ def test_default_callbacks_without_routing_diagnostics():
             enable, project = False, None
 
     assert not any(isinstance(cb, RoutingDiagnostics) for cb in default_callbacks(Cfg))
+
+
+def test_routing_diagnostics_flag_is_validated_and_off_by_default(tmp_path):
+    from lerobot.configs.default import DatasetConfig
+
+    from lerobot_layerroute.train import LayerRouteTrainConfig
+    from lerobot_layerroute.training import TrainerSetupError
+
+    cfg = LayerRouteTrainConfig(dataset=DatasetConfig(repo_id="local/x"), output_dir=tmp_path / "o")
+    assert cfg.routing_diagnostics_freq == 0 and layerroute_callbacks(cfg) == []
+    cfg.routing_diagnostics_freq = 3
+    (cb,) = layerroute_callbacks(cfg)
+    assert isinstance(cb, RoutingDiagnostics) and cb.every_n_steps == 3 and cb.output_dir == cfg.output_dir
+    cfg.routing_diagnostics_freq = -1
+    with pytest.raises(TrainerSetupError, match="--routing_diagnostics_freq must be >= 0"):
+        cfg.validate()

@@ -22,6 +22,9 @@ from lerobot_layerroute.diagnostics import (
 
 SITES = list(range(0, 36, 2))
 
+#: The paper's pi0.5 memory (App. Table 8), written out independently of the package.
+PI05_STORED_LAYERS = (2, 5, 8, 11, 14, 17)
+
 
 @pytest.fixture(scope="module")
 def report():
@@ -86,9 +89,9 @@ def test_entropy_over_training(tmp_path: Path) -> None:
 
 
 def test_pi05_report_plots(tmp_path: Path) -> None:
-    slots = pi05_site_slots()
+    slots = pi05_site_slots(PI05_STORED_LAYERS, 18)
     rng = np.random.default_rng(0)
     weights = {u: {s: rng.dirichlet(np.ones(len(slots[s])), size=2) for s in range(18)} for u in ("a", "b")}
-    rep = aggregate_routing(weights, pi05_layout())
+    rep = aggregate_routing(weights, pi05_layout(PI05_STORED_LAYERS, 18))
     _check_png(plot_routing_heatmap(rep, tmp_path / "pi05.png", dpi=60), (300, 420), (200, 280))
     _check_png(plot_suite_heatmaps(rep, tmp_path / "pi05_suites.png", dpi=60), (400, 500), (200, 260))

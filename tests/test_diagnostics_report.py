@@ -25,6 +25,9 @@ from lerobot_layerroute.routing import RoutingRecorder, boundary_slot, online_ca
 
 STARVLA_SITES = list(range(0, 36, 2))
 
+#: The paper's pi0.5 memory (App. Table 8), written out independently of the package.
+PI05_STORED_LAYERS = (2, 5, 8, 11, 14, 17)
+
 
 def _hand_entropy(p) -> float:
     return -sum(x * math.log(x) for x in p if x > 0)
@@ -61,10 +64,10 @@ def test_starvla_bins_layout() -> None:
 
 
 def test_pi05_layout_bins_and_mixed_k_slots() -> None:
-    layout = pi05_layout()
+    layout = pi05_layout(PI05_STORED_LAYERS, 18)
     assert layout.bins == {n: (3 * i, 3 * i + 1, 3 * i + 2) for i, n in enumerate(BIN_NAMES)}
     stored = [2, 5, 8, 11, 14, 17]
-    slots = pi05_site_slots(stored)
+    slots = pi05_site_slots(stored, 18)
     for s in range(18):
         assert slots[s] == tuple(boundary_slot(stored, h) for h in online_causal_boundaries(stored, s))
     assert [len(slots[s]) for s in range(18)] == [1, 1, 1, 1, 2, 2, 2, 3, 3, 3, 4, 4, 4, 5, 5, 5, 6, 6]
@@ -82,14 +85,14 @@ def test_to_slots_adds_shared_slots_and_keeps_mass() -> None:
 
 
 def test_pi05_aggregation_with_mixed_k_matches_hand() -> None:
-    slots = pi05_site_slots()
+    slots = pi05_site_slots(PI05_STORED_LAYERS, 18)
     rng = np.random.default_rng(1)
     weights = {"a": {s: rng.dirichlet(np.ones(len(slots[s])), size=3) for s in range(18)}}
     # Bin E2 = sites 3 (K=1), 4 (K=2), 5 (K=2): hand-set weights.
     weights["a"][3] = np.ones((2, 1))
     weights["a"][4] = np.array([[0.2, 0.8], [0.2, 0.8]])
     weights["a"][5] = np.array([[0.5, 0.5], [0.7, 0.3]])  # sample mean (0.6, 0.4)
-    report = aggregate_routing(weights, pi05_layout())
+    report = aggregate_routing(weights, pi05_layout(PI05_STORED_LAYERS, 18))
     e2 = [(1 + 0.2 + 0.6) / 3, (0.8 + 0.4) / 3, 0, 0, 0, 0]
     np.testing.assert_allclose(report.suite_bin_dist["a"]["E2"], e2, atol=1e-12)
     np.testing.assert_allclose(report.bin_dist["E1"], [1, 0, 0, 0, 0, 0])

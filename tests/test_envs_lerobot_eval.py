@@ -1,7 +1,8 @@
 """The unmodified ``lerobot-eval --env.type=gymnasium_robotics`` on two Fetch tasks and one Adroit task.
 
-A module fixture records two short episodes per task and saves a tiny (untrained)
-``pi05_layerroute`` checkpoint with that data's normalisation; each test then runs
+A module fixture saves a tiny (untrained) ``pi05_layerroute`` checkpoint per task with the
+normalisation of two recorded episodes (FetchReach: the session's ``fetch_reach_dataset``,
+the others recorded here, 8 steps at most); each test then runs
 ``lerobot-eval`` as a subprocess (2 episodes of 6 steps, 2 vectorised envs) and reads
 ``eval_info.json``. Bad input: a checkpoint of another task, through the CLI and in-process
 (unknown task ids are covered in ``test_envs_gymnasium_robotics.py``).
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_layerroute.demo import (
+from lerobot_layerroute.testing import (
     lerobot_eval_command,
     run_streaming,
     save_initial_checkpoint,
@@ -34,24 +35,28 @@ pytestmark = pytest.mark.timeout(900)
 
 
 @pytest.fixture(scope="module")
-def checkpoints(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-    from lerobot_layerroute.testing.datasets import (
-        gymnasium_robotics_instructions,
-        record_gymnasium_robotics_dataset,
-    )
+def checkpoints(
+    tmp_path_factory: pytest.TempPathFactory, fetch_tokenizer_dir: Path, fetch_reach_dataset
+) -> dict[str, Path]:
+    """One config for the three tasks (not the session's ``fetch_reach_checkpoint``): chunk 4 and
+    a 72-token prompt, which Adroit's 39-value state needs."""
+    from lerobot_layerroute.testing.datasets import record_gymnasium_robotics_dataset
 
     tmp = tmp_path_factory.mktemp("envs_eval")
-    tokenizer = build_tiny_tokenizer(tmp / "tokenizer", texts=gymnasium_robotics_instructions())
     out = {}
     for task, extra in TASKS.items():
-        root, repo_id = tmp / f"data_{task}", f"local/{task.lower()}"
-        record_gymnasium_robotics_dataset(root, task=task, repo_id=repo_id, num_episodes=2, episode_length=8)
+        if task == fetch_reach_dataset.task:
+            root, repo_id = fetch_reach_dataset.root, fetch_reach_dataset.repo_id
+        else:
+            root, repo_id = tmp / f"data_{task}", f"local/{task.lower()}"
+            record_gymnasium_robotics_dataset(
+                root, task=task, repo_id=repo_id, num_episodes=2, episode_length=8
+            )
         out[task] = save_initial_checkpoint(
             tmp / f"checkpoint_{task}",
             dataset_root=root,
             repo_id=repo_id,
-            tokenizer_dir=tokenizer,
+            tokenizer_dir=fetch_tokenizer_dir,
             chunk_size=4,
             n_action_steps=4,
             tokenizer_max_length=72,

@@ -10,9 +10,9 @@ import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_layerroute.demo import lerobot_train_command, run_streaming, subprocess_env
 from lerobot_layerroute.envs import get_task
 from lerobot_layerroute.envs.record import main
+from lerobot_layerroute.testing import lerobot_train_command, run_streaming, subprocess_env
 
 TASK = "FetchPickAndPlace-v4"
 REPO_ID = "local/fetch_pick"
@@ -70,14 +70,12 @@ def test_recorded_dataset_loads_with_lerobot_dataset(recorded: Path):
     assert np.all(np.asarray(goal["q99"])[25:28] > np.asarray(goal["q01"])[25:28])
 
 
-def test_recorded_dataset_trains_with_lerobot_train(recorded: Path, tmp_path: Path):
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-    from lerobot_layerroute.testing.datasets import gymnasium_robotics_instructions
-
-    tokenizer = build_tiny_tokenizer(tmp_path / "tokenizer", texts=gymnasium_robotics_instructions())
+def test_recorded_dataset_trains_with_lerobot_train(
+    recorded: Path, tmp_path: Path, fetch_tokenizer_dir: Path
+):
     cmd = lerobot_train_command(
         dataset_root=recorded,
-        tokenizer_dir=tokenizer,
+        tokenizer_dir=fetch_tokenizer_dir,
         output_dir=tmp_path / "train",
         steps=3,
         batch_size=2,

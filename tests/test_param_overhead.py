@@ -1,14 +1,15 @@
-"""Full-size parameter overhead on the meta device (printed; compared in the closing note)."""
+"""Full-size parameter overhead on the meta device: exact router / adapter / reread counts and the
+added percentage of the base model (also printed)."""
 
 from __future__ import annotations
 
-from lerobot_layerroute.bench.params import pi05_param_overhead
+from lerobot_layerroute.bench.params import param_overhead
 
 
 def test_pi05_full_size_overhead_on_meta(capsys):
-    static = pi05_param_overhead("static")
-    router = pi05_param_overhead("router-only")
-    full = pi05_param_overhead("full")
+    static = param_overhead("pi05", "static")
+    router = param_overhead("pi05", "router-only")
+    full = param_overhead("pi05", "full")
     # The base is LeRobot's pi0.5 at full size (about 4.14 B with its 257k-token embedding).
     assert static.added == 0 and 4.0e9 < static.base < 4.3e9
     assert router.base == full.base == static.base
@@ -25,14 +26,12 @@ def test_pi05_full_size_overhead_on_meta(capsys):
 
 
 def test_starvla_full_size_overhead_on_meta(capsys):
-    from lerobot_layerroute.bench.params import starvla_param_overhead
-
-    router = starvla_param_overhead("router-only")
-    full = starvla_param_overhead("full")
+    router = param_overhead("starvla", "router-only")
+    full = param_overhead("starvla", "full")
     d, d_sel, sites, blocks = 2560, 256, 18, 36
     assert router.by_module == {"router": sites * (4 * d + 2 * d_sel * d)}
     assert full.by_module["reread"] == blocks * 2 * d
-    assert starvla_param_overhead("static").added == 0
+    assert param_overhead("starvla", "static").added == 0
     with capsys.disabled():
         for o in (router, full):
             print(

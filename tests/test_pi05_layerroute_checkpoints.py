@@ -105,7 +105,7 @@ def test_missing_weights_file_is_an_error(tmp_path):
 
 def test_optim_params_split_base_and_routing_groups():
     config = tiny_config()
-    config.optimizer_routing_lr = 3e-4
+    config.optimizer_group_lrs = {"routing": 3e-4}
     policy = PI05LayerRoutePolicy(config)
     groups = {g["name"]: g for g in policy.get_optim_params()}
     assert set(groups) == {"base", "routing"}

@@ -95,10 +95,10 @@ def test_processor_tokenizes_with_a_local_tokenizer(tiny_tokenizer_dir):
 
 def test_tokenizer_larger_than_the_preset_vocabulary(tiny_tokenizer_dir, monkeypatch):
     from lerobot_layerroute.policies.pi05_layerroute import processor_pi05_layerroute as proc
-    from lerobot_layerroute.presets import PRESETS, BackboneSpec
+    from lerobot_layerroute.policies.pi05_layerroute.presets import PI05_PRESETS, PI05BackboneSpec
 
-    small = BackboneSpec(**{**PRESETS["tiny"].__dict__, "vocab_size": 8})
-    monkeypatch.setitem(PRESETS, "tiny", small)
+    small = PI05BackboneSpec(**{**PI05_PRESETS["tiny"].__dict__, "vocab_size": 8})
+    monkeypatch.setitem(PI05_PRESETS, "tiny", small)
     config = tiny_config()
     config.tokenizer_name = str(tiny_tokenizer_dir)
     with pytest.raises(ValueError, match=r"tokens but the 'tiny' preset embeds only 8"):

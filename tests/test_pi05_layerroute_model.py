@@ -16,7 +16,7 @@ from routing_utils import assert_same_routing
 
 from lerobot_layerroute.policies.pi05_layerroute.configuration_pi05_layerroute import PI05LayerRouteConfig
 from lerobot_layerroute.policies.pi05_layerroute.layerroute_pi05 import PI05LayerRoute
-from lerobot_layerroute.presets import get_preset
+from lerobot_layerroute.policies.pi05_layerroute.presets import PI05_PRESETS
 from lerobot_layerroute.routing import ROUTE_RULES, RoutingConfig
 
 NATIVE = {"router": False, "reread": False}
@@ -76,8 +76,8 @@ def test_training_and_inference_paths_route_identically(route, reread):
     model = policy.model
     with torch.no_grad(), policy.record_routing() as rec:
         joint = model.predict_velocity_joint(*inputs, x_t, t)
-        prefix = model.encode_prefix(*inputs)
-        step = model.denoise_step_routed(prefix, x_t, t)
+        context = model.encode_context(*inputs)
+        step = model.denoise_step_routed(context, x_t, t)
     torch.testing.assert_close(joint, step, rtol=1e-4, atol=1e-5)
     train_pass, infer_pass = rec.passes
     assert len(train_pass.alpha) == 6
@@ -106,7 +106,7 @@ def _as_boundary(name: str) -> int:
 
 
 def test_online_memory_bank_matches_the_appendix_table_layer_by_layer():
-    spec = get_preset("full")
+    spec = PI05_PRESETS["full"]
     routing = RoutingConfig(vlm_layers=[2, 5, 8, 11, 14, 17], action_memory_layers=[2, 5, 8, 11, 14, 17])
     with torch.device("meta"):
         route = PI05LayerRoute(routing, spec)
@@ -124,7 +124,7 @@ def test_bank_holds_the_vlm_states_the_rule_names():
     policy = tiny_policy(vlm_layers=[1, 3, 4])
     model = policy.model
     inputs = model_inputs(policy, make_batch())
-    prefix = model.encode_prefix(*inputs)
+    context = model.encode_context(*inputs)
     seen: dict[int, list[torch.Tensor]] = {}
 
     def spy(site):
@@ -139,13 +139,13 @@ def test_bank_holds_the_vlm_states_the_rule_names():
     with torch.no_grad():
         model.predict_velocity_joint(*inputs, x_t, torch.tensor([0.5, 0.5]))
     vlm_hidden = _vlm_hidden_states(model, inputs)
-    valid = prefix["pad_masks"]  # padding rows are masked everywhere they are read
+    valid = context.pad_masks  # padding rows are masked everywhere they are read
     for site in model.layerroute.sites:
         assert site.boundaries == _expected_boundaries(site.layer, [1, 3, 4])
         for h, tensor in zip(site.boundaries, seen[site.layer], strict=True):
             torch.testing.assert_close(tensor[valid], vlm_hidden[h][valid], rtol=1e-5, atol=1e-5)
             torch.testing.assert_close(
-                prefix["routing"].bank[h][valid], vlm_hidden[h][valid], rtol=1e-5, atol=1e-5
+                context.routing.bank[h][valid], vlm_hidden[h][valid], rtol=1e-5, atol=1e-5
             )
 
 

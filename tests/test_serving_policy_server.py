@@ -1,8 +1,8 @@
 """``lerobot-layerroute-serve`` on 127.0.0.1: 50 requests (some malformed), health, equality with select_action.
 
-One module fixture saves a tiny ``pi05_layerroute`` checkpoint for a recorded FetchReach
-dataset and starts the server as a subprocess (``--port 0 --seed``); the client sends real
-rendered FetchReach observations.
+A module fixture starts the server as a subprocess (``--port 0 --seed``) on the session's
+untrained tiny ``pi05_layerroute`` FetchReach checkpoint (``fetch_reach_checkpoint`` in
+``conftest.py``); the client sends real rendered FetchReach observations.
 """
 
 from __future__ import annotations
@@ -17,42 +17,14 @@ import numpy as np
 import pytest
 import torch
 
-from lerobot_layerroute.demo import save_initial_checkpoint, subprocess_env
 from lerobot_layerroute.serving import PolicyClient, PolicyServerError, health, msgpack_numpy
+from lerobot_layerroute.testing import save_initial_checkpoint, subprocess_env
 
 TASK = "FetchReach-v4"
 CAMERA = "observation.images.external_camera_0"
 SEED = 7
-CHUNK, N_ACTION_STEPS = 10, 5
 
 pytestmark = pytest.mark.timeout(400)
-
-
-@pytest.fixture(scope="module")
-def reach_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from lerobot_layerroute.testing.datasets import record_gymnasium_robotics_dataset
-
-    root = tmp_path_factory.mktemp("serving") / "data"
-    record_gymnasium_robotics_dataset(root, task=TASK, repo_id="local/reach", num_episodes=2)
-    return root
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory: pytest.TempPathFactory, reach_data: Path) -> Path:
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-    from lerobot_layerroute.testing.datasets import gymnasium_robotics_instructions
-
-    tmp = tmp_path_factory.mktemp("serving_pi05")
-    tokenizer = build_tiny_tokenizer(tmp / "tokenizer", texts=gymnasium_robotics_instructions())
-    return save_initial_checkpoint(
-        tmp / "checkpoint",
-        dataset_root=reach_data,
-        repo_id="local/reach",
-        tokenizer_dir=tokenizer,
-        chunk_size=CHUNK,
-        n_action_steps=N_ACTION_STEPS,
-        tokenizer_max_length=40,
-    )
 
 
 class _Server:
@@ -85,8 +57,8 @@ class _Server:
 
 
 @pytest.fixture(scope="module")
-def server(checkpoint: Path):
-    srv = _Server(checkpoint)
+def server(fetch_reach_checkpoint):
+    srv = _Server(fetch_reach_checkpoint.path)
     srv.wait(timeout=180)
     yield srv
     srv.proc.terminate()
@@ -138,7 +110,8 @@ def _malformed(good: dict) -> list[tuple[object, str]]:
     ]
 
 
-def test_fifty_requests_with_malformed_ones(server, observations):
+def test_fifty_requests_with_malformed_ones(server, fetch_reach_checkpoint, observations):
+    chunk, n_action_steps = fetch_reach_checkpoint.chunk_size, fetch_reach_checkpoint.n_action_steps
     port = server.wait(0)
     assert health("127.0.0.1", port)
     bad = _malformed(observations[0])
@@ -146,7 +119,7 @@ def test_fifty_requests_with_malformed_ones(server, observations):
     with PolicyClient("127.0.0.1", port) as client:
         meta = client.metadata
         assert meta["policy_type"] == "pi05_layerroute" and meta["action_dim"] == 4
-        assert meta["chunk_size"] == CHUNK and meta["n_action_steps"] == N_ACTION_STEPS
+        assert meta["chunk_size"] == chunk and meta["n_action_steps"] == n_action_steps
         assert meta["images"] == {CAMERA: [3, 64, 64]} and meta["vectors"] == {"observation.state": [16]}
         good = iter(observations)
         for i in range(50):
@@ -159,7 +132,7 @@ def test_fifty_requests_with_malformed_ones(server, observations):
             else:
                 reply = client.infer(next(good))
                 actions = reply["actions"]
-                assert actions.shape == (CHUNK, 4) and actions.dtype == np.float32
+                assert actions.shape == (chunk, 4) and actions.dtype == np.float32
                 assert np.isfinite(actions).all() and reply["server_timing"]["infer_ms"] > 0
                 replies_ok += 1
         assert client.reset() == {"__ack__": "reset"}
@@ -167,10 +140,10 @@ def test_fifty_requests_with_malformed_ones(server, observations):
     assert server.proc.poll() is None, "the server died"
     assert health("127.0.0.1", port)
     with PolicyClient("127.0.0.1", port) as client:  # and still answers a new client
-        assert client.infer(observations[1])["actions"].shape == (CHUNK, 4)
+        assert client.infer(observations[1])["actions"].shape == (chunk, 4)
 
 
-def test_actions_equal_select_action_on_the_same_inputs(server, checkpoint, observations):
+def test_actions_equal_select_action_on_the_same_inputs(server, fetch_reach_checkpoint, observations):
     """Server chunk == predict_action_chunk == successive select_action, same seed and inputs."""
     from lerobot.envs.utils import preprocess_observation
     from lerobot.policies.factory import make_pre_post_processors
@@ -180,6 +153,7 @@ def test_actions_equal_select_action_on_the_same_inputs(server, checkpoint, obse
     )
     from lerobot_layerroute.policies.pi05_layerroute.modeling_pi05_layerroute import PI05LayerRoutePolicy
 
+    checkpoint, n_action_steps = fetch_reach_checkpoint.path, fetch_reach_checkpoint.n_action_steps
     cfg = PI05LayerRouteConfig.from_pretrained(str(checkpoint))
     policy = PI05LayerRoutePolicy.from_pretrained(str(checkpoint), config=cfg).eval()
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(checkpoint))
@@ -198,21 +172,23 @@ def test_actions_equal_select_action_on_the_same_inputs(server, checkpoint, obse
             torch.manual_seed(SEED)
             policy.reset()
             processed = pre(lerobot_batch(obs))
-            selected = torch.stack([post(policy.select_action(processed))[0] for _ in range(N_ACTION_STEPS)])
-            np.testing.assert_allclose(served[:N_ACTION_STEPS], selected.numpy(), rtol=1e-4, atol=1e-5)
+            selected = torch.stack([post(policy.select_action(processed))[0] for _ in range(n_action_steps)])
+            np.testing.assert_allclose(served[:n_action_steps], selected.numpy(), rtol=1e-4, atol=1e-5)
             torch.manual_seed(SEED)
             chunk = post(policy.predict_action_chunk(pre(lerobot_batch(obs))))[0]
             np.testing.assert_allclose(served, chunk.numpy(), rtol=1e-4, atol=1e-5)
 
 
-def test_serves_a_starvla_checkpoint_in_process(tmp_path, reach_data, tiny_qwen_vl_dir, observations):
+def test_serves_a_starvla_checkpoint_in_process(
+    tmp_path, fetch_reach_dataset, tiny_qwen_vl_dir, observations
+):
     """The other policy type, through an in-thread server and the client."""
     from lerobot_layerroute.serving import MalformedObservationError, PolicyServer, ServedPolicy
 
     path = save_initial_checkpoint(
         tmp_path / "starvla",
-        dataset_root=reach_data,
-        repo_id="local/reach",
+        dataset_root=fetch_reach_dataset.root,
+        repo_id=fetch_reach_dataset.repo_id,
         tokenizer_dir=tiny_qwen_vl_dir,
         policy_type="starvla_layerroute",
         chunk_size=4,

@@ -7,7 +7,7 @@ import torch
 
 from lerobot_layerroute.policies.starvla_layerroute.dit import DiTSpec, StarVLAActionHead
 from lerobot_layerroute.policies.starvla_layerroute.layerroute_starvla import StarVLALayerRoute
-from lerobot_layerroute.presets import STARVLA_PRESETS
+from lerobot_layerroute.policies.starvla_layerroute.presets import STARVLA_PRESETS
 from lerobot_layerroute.routing import RoutingConfig, RoutingRecorder
 
 
@@ -19,14 +19,14 @@ def test_full_size_dit_and_router_forward_on_cpu():
     routing = RoutingConfig(vlm_layers=list(spec.vlm_layers), action_memory_layers=list(range(1, 36, 2)))
     torch.manual_seed(0)
     dtype = torch.bfloat16  # 3.3 B DiT parameters: bfloat16 keeps the run inside 24 GB
-    head = StarVLAActionHead(DiTSpec(width=width, context_dim=width), action_dim=7, state_dim=7).to(dtype)
+    head = StarVLAActionHead(DiTSpec.from_backbone(spec, width), action_dim=7, state_dim=7).to(dtype)
     route = StarVLALayerRoute(routing, 36, width, width, spec.vlm.num_layers)
     assert sum(p.numel() for p in head.blocks.parameters()) > 3e9
     states = {n: torch.randn(1, tokens, width, dtype=dtype) for n in spec.vlm_layers}
     mask = torch.ones(1, tokens, dtype=torch.bool)
     recorder = RoutingRecorder()
     with torch.no_grad():
-        context = route.prepare(states, mask)
+        context = route.build_context(states, mask)
         x_t = torch.randn(1, 16, 7, dtype=dtype)
         a, temb = head.embed(x_t, torch.tensor([500]), torch.randn(1, 7, dtype=dtype))
         out = head.decode(route.run(head, a, temb, context, recorder), 16)

@@ -49,8 +49,8 @@ def _capture(policy):
         hooks.append(
             block.attn.register_forward_pre_hook(lambda m, args, b=b: seen["context"].__setitem__(b, args[1]))
         )
-    if policy.model.route.rereads is not None:
-        for b, reread in enumerate(policy.model.route.rereads):
+    if policy.model.layerroute.rereads is not None:
+        for b, reread in enumerate(policy.model.layerroute.rereads):
             hooks.append(_spy_read(reread, b, seen["sources"]))
     hooks.append(
         policy.model.vlm.register_forward_hook(
@@ -120,7 +120,7 @@ def test_route_rules_match_the_equations_on_real_intermediate_tensors(tiny_qwen_
     a_init = seen["block_in"][0]
     last_pass = rec.passes[-1]  # hooks keep the last denoising step's tensors
     for b in cross_block_indices(len(policy.model.head.blocks)):
-        router = policy.model.route.routers[str(b)]
+        router = policy.model.layerroute.routers[str(b)]
         expected = _expected_alpha(router, route, seen["block_in"][b], a_init, pooled_v)
         torch.testing.assert_close(last_pass.alpha[b], expected, rtol=1e-5, atol=1e-6)
         mixed = sum(expected[:, n, None, None] * candidates[n] for n in range(6))
@@ -140,7 +140,7 @@ def test_routing_is_uniform_at_initialisation(tiny_qwen_vl_dir):
 
 def test_static_interface_reads_the_paired_vlm_layer_exactly(tiny_qwen_vl_dir):
     policy = tiny_policy(tiny_qwen_vl_dir, router=False, reread=False)
-    assert policy.model.route.routers.__len__() == 0 and policy.model.route.rereads is None
+    assert policy.model.layerroute.routers.__len__() == 0 and policy.model.layerroute.rereads is None
     seen, hooks = _capture(policy)
     with torch.no_grad():
         policy.predict_action_chunk(make_batch())
@@ -172,7 +172,7 @@ def test_reread_sources_detached_except_the_current_state(tiny_qwen_vl_dir):
     # the initial source is a detached copy of the block-0 input, which itself keeps its graph
     assert torch.equal(seen["sources"][0][0], seen["block_in"][0]) and seen["block_in"][0].requires_grad
     loss.backward()
-    for name, p in policy.model.route.named_parameters():
+    for name, p in policy.model.layerroute.named_parameters():
         if name.endswith("norm_v.bias"):
             continue  # a shift shared by every logit: softmax cancels it, its gradient is 0
         assert p.grad is not None and p.grad.abs().sum() > 0, name
@@ -186,7 +186,7 @@ def test_initial_route_query_comes_from_the_first_site_with_gradient(tiny_qwen_v
     loss.backward()
     # a_init is not detached: the router of a late site sends gradient into the embeddings
     assert policy.model.head.future_tokens.weight.grad.abs().sum() > 0
-    assert policy.model.route.routers["4"].q_proj.weight.grad.abs().sum() > 0
+    assert policy.model.layerroute.routers["4"].q_proj.weight.grad.abs().sum() > 0
 
 
 def test_eighteen_candidate_granularity_builds():
@@ -204,7 +204,9 @@ def test_per_group_learning_rates_partition_the_parameters(tiny_qwen_vl_dir):
     assert len(ids) == len(set(ids))
     assert set(ids) == {id(p) for p in policy.parameters() if p.requires_grad}
     assert {id(p) for p in groups["vlm"]["params"]} == {id(p) for p in policy.model.vlm.parameters()}
-    assert {id(p) for p in groups["routing"]["params"]} == {id(p) for p in policy.model.route.parameters()}
+    assert {id(p) for p in groups["routing"]["params"]} == {
+        id(p) for p in policy.model.layerroute.parameters()
+    }
 
 
 def test_repeated_batch_loss_falls(tiny_qwen_vl_dir):
@@ -242,7 +244,7 @@ def test_static_checkpoint_loads_as_base_with_new_routing(tiny_qwen_vl_dir, tmp_
     static.save_pretrained(tmp_path)
     config = tiny_config(tiny_qwen_vl_dir)
     routed = StarVLALayerRoutePolicy.from_pretrained(tmp_path, config=config)
-    routing_keys = sorted(k for k in routed.state_dict() if k.startswith("model.route."))
+    routing_keys = sorted(k for k in routed.state_dict() if k.startswith("model.layerroute."))
     assert sorted(routed.loading_report["new"]) == routing_keys and routing_keys
     for k, v in static.state_dict().items():
         torch.testing.assert_close(routed.state_dict()[k], v, rtol=0, atol=0)

@@ -8,7 +8,10 @@ import pytest
 import torch
 from pi05_utils import tiny_config
 
-from lerobot_layerroute.optim import ScaledWarmupConstantSchedulerConfig, ScaledWarmupCosineSchedulerConfig
+from lerobot_layerroute.policies.lr_schedules import (
+    ScaledWarmupConstantSchedulerConfig,
+    ScaledWarmupCosineSchedulerConfig,
+)
 from lerobot_layerroute.policies.pi05_layerroute.modeling_pi05_layerroute import PI05LayerRoutePolicy
 from lerobot_layerroute.training.errors import TrainerSetupError
 from lerobot_layerroute.training.optim import (
@@ -72,7 +75,7 @@ def test_warmup_constant_matches_closed_form_and_scales_for_short_runs():
 
 def test_optimizer_groups_keep_the_policys_learning_rates_after_warmup():
     cfg = tiny_config()
-    cfg.optimizer_routing_lr = 3e-4
+    cfg.optimizer_group_lrs = {"routing": 3e-4}
     torch.manual_seed(0)
     policy = PI05LayerRoutePolicy(cfg)
     expected = {g["name"]: g["lr"] for g in policy.get_optim_params()}

@@ -16,7 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_layerroute.training.cli import main, register_plugins
+from lerobot_layerroute.plugin import register_plugins
+from lerobot_layerroute.train import main
 
 REPO = Path(__file__).resolve().parents[1]
 RUNS = REPO / "recipes" / "runs"
@@ -69,10 +70,10 @@ def test_script_dry_run_resolves(benchmark, policy, seed, tmp_path, capsys):
     launch = printed_command(script, tmp_path)
     recipe = next(a.split("=", 1)[1] for a in launch if a.startswith("--trainer.recipe="))
     assert launch[:4] == ["accelerate", "launch", "--config_file", recipe]
-    assert launch[4:6] == ["-m", "lerobot_layerroute.training.cli"]
+    assert launch[4:6] == ["-m", "lerobot_layerroute.train"]
 
     dry = printed_command(script, tmp_path, "--dry-run")
-    assert dry[1:3] == ["-m", "lerobot_layerroute.training.cli"]
+    assert dry[1:3] == ["-m", "lerobot_layerroute.train"]
     assert main(dry[3:]) == 0, capsys.readouterr().err[-3000:]
     report = json.loads(capsys.readouterr().out)
 

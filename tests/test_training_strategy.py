@@ -10,7 +10,7 @@ import pytest
 from lerobot.configs.default import DatasetConfig
 from lerobot.optim import AdamWConfig
 
-from lerobot_layerroute.training.config import LayerRouteTrainConfig, TrainerConfig
+from lerobot_layerroute.training.config import TrainConfig, TrainerConfig
 from lerobot_layerroute.training.errors import RecipeError
 from lerobot_layerroute.training.strategy import Recipe, resolve_plan
 
@@ -18,9 +18,9 @@ RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 ACCELERATE_RECIPES = sorted((RECIPES / "accelerate").glob("*.yaml"))
 
 
-def _cfg(recipe: Path | None, batch_size: int = 32, **trainer) -> LayerRouteTrainConfig:
+def _cfg(recipe: Path | None, batch_size: int = 32, **trainer) -> TrainConfig:
     """A config without a policy: resolve_plan only reads the batch, optimizer and trainer fields."""
-    cfg = LayerRouteTrainConfig(dataset=DatasetConfig(repo_id="local/x"), batch_size=batch_size)
+    cfg = TrainConfig(dataset=DatasetConfig(repo_id="local/x"), batch_size=batch_size)
     cfg.optimizer = AdamWConfig(lr=5e-5, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-8, grad_clip_norm=1.0)
     cfg.trainer = TrainerConfig(recipe=str(recipe) if recipe else None, **trainer)
     return cfg

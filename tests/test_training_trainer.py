@@ -29,7 +29,7 @@ def tiny_args(tokenizer_dir: Path, dataset, output_dir: Path, *, seed: int = 7, 
         output_dir,
         steps=STEPS,
         seed=seed,
-        extra=["--policy.optimizer_routing_lr=1e-4", "--trainer.keep_last_checkpoints=2", *extra],
+        extra=['--policy.optimizer_group_lrs={"routing": 1e-4}', "--trainer.keep_last_checkpoints=2", *extra],
     )
 
 
@@ -188,7 +188,7 @@ def test_checkpoint_evaluates_with_lerobot_eval_on_pusht(tmp_path, tiny_tokenize
     """The saved pretrained_model runs under the unmodified ``lerobot-eval --policy.path``."""
     from types import SimpleNamespace
 
-    from lerobot_layerroute.demo import lerobot_eval_command, run_streaming, subprocess_env
+    from lerobot_layerroute.testing import lerobot_eval_command, run_streaming, subprocess_env
     from lerobot_layerroute.testing.datasets import record_pusht_dataset
 
     record_pusht_dataset(tmp_path / "pusht", repo_id="local/pusht", num_episodes=2, max_steps=20, seed=0)

@@ -1,1 +1,4 @@
-"""Overhead measurements (Table 10): parameter counts now; FLOPs and latency build on it."""
+"""Overhead measurements (Table 10): parameters, FLOPs and operators, latency.
+
+Every policy is reached through its package's ``benchmark`` module (:mod:`.policies`).
+"""

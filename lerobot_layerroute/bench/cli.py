@@ -17,7 +17,8 @@ from collections.abc import Sequence
 
 import torch
 
-from .params import pi05_param_overhead, starvla_param_overhead
+from .params import param_overhead
+from .policies import policy_names
 
 VARIANT_ORDER = ("static", "router-only", "full")
 
@@ -28,10 +29,9 @@ def _emit(row: dict) -> None:
 
 
 def run_params(policy: str) -> list[dict]:
-    count = pi05_param_overhead if policy == "pi05" else starvla_param_overhead
     rows = []
     for variant in VARIANT_ORDER:
-        o = count(variant)
+        o = param_overhead(policy, variant)
         rows.append(
             {
                 "policy": policy,
@@ -46,10 +46,9 @@ def run_params(policy: str) -> list[dict]:
 
 
 def run_flops(policy: str, inference_cache: bool) -> list[dict]:
-    from .flops import pi05_flops, starvla_flops
+    from .flops import count_flops
 
-    count = pi05_flops if policy == "pi05" else starvla_flops
-    results = {v: count(v, inference_cache=inference_cache) for v in VARIANT_ORDER}
+    results = {v: count_flops(policy, v, inference_cache=inference_cache) for v in VARIANT_ORDER}
     static = results["static"]
     return [
         {
@@ -100,6 +99,7 @@ def run_latency(args: argparse.Namespace) -> list[dict]:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="lerobot-layerroute-bench", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    policies = policy_names()
     for name, help_text in (
         ("params", "parameter overhead at full size (meta device)"),
         (
@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
         ("latency", "median inference / training-step time, same weights, one process"),
     ):
         p = sub.add_parser(name, help=help_text)
-        p.add_argument("--policy", choices=("pi05", "starvla"), default="pi05")
+        p.add_argument("--policy", choices=policies, default="pi05", help="a LayerRoute policy type")
         if name in ("flops", "latency"):
             p.add_argument(
                 "--no-inference-cache",

@@ -20,9 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from torch import nn
 
-from .params import VARIANTS
+from .policies import benchmark_module, routing_config
 
 TIMED_VARIANTS = ("static", "router-only", "full")
 
@@ -55,11 +54,12 @@ class Timing:
         return out
 
 
-def _share_base_weights(source: nn.Module, target: nn.Module, routing_prefix: str) -> None:
-    state = {k: v for k, v in source.state_dict().items() if not k.startswith(routing_prefix)}
+def _share_base_weights(source, target) -> None:
+    """Copy every non-LayerRoute tensor of ``source`` into ``target`` (same backbone)."""
+    state = {k: v for k, v in source.state_dict().items() if not source.is_routing_key(k)}
     missing, unexpected = target.load_state_dict(state, strict=False)
     assert not unexpected, unexpected
-    assert all(k.startswith(routing_prefix) for k in missing), missing
+    assert all(target.is_routing_key(k) for k in missing), missing
 
 
 def _sync(device: torch.device) -> None:
@@ -88,6 +88,32 @@ def _time(fn: Callable[[], object], device: torch.device) -> float:
     return (time.perf_counter() - start) * 1e3
 
 
+#: Robot of the latency benchmark: two 64x64 cameras, an 8-D state, a 7-D action.
+INPUT_FEATURES = {
+    "observation.images.top": ((3, 64, 64), "VISUAL"),
+    "observation.images.wrist": ((3, 64, 64), "VISUAL"),
+    "observation.state": ((8,), "STATE"),
+}
+OUTPUT_FEATURES = {"action": ((7,), "ACTION")}
+
+
+def _features(spec: dict[str, tuple[tuple[int, ...], str]]):
+    from lerobot.configs import FeatureType, PolicyFeature
+
+    return {key: PolicyFeature(FeatureType[kind], shape) for key, (shape, kind) in spec.items()}
+
+
+def tiny_processor(kind: str, workdir: Path) -> Path:
+    """A local processor directory of ``kind`` (a policy's ``TINY_PROCESSOR``) for its tiny preset."""
+    from lerobot_layerroute.testing import build_tiny_qwen2_5_vl, build_tiny_qwen3_vl
+
+    builders = {"qwen3_vl": build_tiny_qwen3_vl, "qwen2_5_vl": build_tiny_qwen2_5_vl}
+    if kind not in builders:
+        raise ValueError(f"No offline builder for a {kind!r} processor; known: {', '.join(builders)}.")
+    out = workdir / f"tiny_{kind}"
+    return out if out.exists() else builders[kind](out, save_weights=False)
+
+
 def build_variants(
     policy_type: str,
     preset: str,
@@ -97,98 +123,36 @@ def build_variants(
     compile_step: bool = False,
     compile_mode: str = "default",
 ):
-    """(policies by variant, batch builder) for ``pi05`` or ``starvla`` at ``preset`` size."""
-    from lerobot.configs import FeatureType, PolicyFeature
+    """(policies by variant, batch builder) of ``policy_type`` (e.g. ``pi05``) at ``preset`` size.
 
-    from lerobot_layerroute.routing import RoutingConfig
-
-    features_in = {
-        "observation.images.top": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-        "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-        "observation.state": PolicyFeature(FeatureType.STATE, (8,)),
-    }
-    features_out = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    Every variant has the full variant's base weights; router-only also its router weights.
+    """
+    workloads = benchmark_module(policy_type)
+    workdir = workdir or Path(tempfile.mkdtemp(prefix="layerroute_bench_"))
+    local = {}
+    if preset == "tiny" and getattr(workloads, "TINY_PROCESSOR", None):
+        local["tokenizer_name"] = str(tiny_processor(workloads.TINY_PROCESSOR, workdir))
     policies = {}
-    if policy_type == "pi05":
-        from lerobot_layerroute.policies.pi05_layerroute.configuration_pi05_layerroute import (
-            PI05LayerRouteConfig,
+    for variant in reversed(TIMED_VARIANTS):
+        torch.manual_seed(0)
+        policies[variant] = workloads.build_policy(
+            routing_config(variant),
+            preset,
+            workdir,
+            device=device,
+            inference_cache=inference_cache,
+            compile_denoise_step=compile_step,
+            compile_mode=compile_mode,
+            input_features=_features(INPUT_FEATURES),
+            output_features=_features(OUTPUT_FEATURES),
+            **local,
         )
-        from lerobot_layerroute.policies.pi05_layerroute.modeling_pi05_layerroute import (
-            ROUTING_PREFIX,
-            PI05LayerRoutePolicy,
-        )
-
-        for variant in reversed(TIMED_VARIANTS):
-            config = PI05LayerRouteConfig(
-                preset=preset,
-                device=device,
-                routing=RoutingConfig(**VARIANTS[variant]),
-                inference_cache=inference_cache,
-                compile_denoise_step=compile_step,
-                compile_mode=compile_mode,
-                input_features=dict(features_in),
-                output_features=dict(features_out),
-            )
-            torch.manual_seed(0)
-            policies[variant] = PI05LayerRoutePolicy(config)
-        prompt = 48 if preset == "tiny" else 200
-
-        def batch() -> dict:
-            return {
-                "observation.images.top": torch.rand(1, 3, 64, 64, device=device),
-                "observation.images.wrist": torch.rand(1, 3, 64, 64, device=device),
-                "observation.language.tokens": torch.randint(0, 1000, (1, prompt), device=device),
-                "observation.language.attention_mask": torch.ones(1, prompt, dtype=torch.bool, device=device),
-                "action": torch.randn(1, policies["full"].config.chunk_size, 7, device=device),
-            }
-
-    elif policy_type == "starvla":
-        from lerobot_layerroute.policies.starvla_layerroute.configuration_starvla_layerroute import (
-            StarVLALayerRouteConfig,
-        )
-        from lerobot_layerroute.policies.starvla_layerroute.modeling_starvla_layerroute import (
-            ROUTING_PREFIX,
-            StarVLALayerRoutePolicy,
-        )
-
-        processor = ""
-        if preset == "tiny":
-            from lerobot_layerroute.testing.qwen_vl import build_tiny_qwen3_vl
-
-            workdir = workdir or Path(tempfile.mkdtemp(prefix="layerroute_bench_"))
-            processor = str(build_tiny_qwen3_vl(workdir / "tiny_qwen3_vl", save_weights=False))
-        for variant in reversed(TIMED_VARIANTS):
-            config = StarVLALayerRouteConfig(
-                preset=preset,
-                tokenizer_name=processor,
-                device=device,
-                routing=RoutingConfig(**VARIANTS[variant]),
-                inference_cache=inference_cache,
-                compile_denoise_step=compile_step,
-                compile_mode=compile_mode,
-                input_features=dict(features_in),
-                output_features=dict(features_out),
-            )
-            torch.manual_seed(0)
-            policies[variant] = StarVLALayerRoutePolicy(config)
-
-        def batch() -> dict:
-            return {
-                "observation.images.top": torch.rand(1, 3, 64, 64, device=device),
-                "observation.images.wrist": torch.rand(1, 3, 64, 64, device=device),
-                "observation.state": torch.rand(1, 8, device=device),
-                "task": ["pick up the cube"],
-                "action": torch.randn(1, policies["full"].config.chunk_size, 7, device=device),
-            }
-
-    else:
-        raise ValueError(f"Unknown policy {policy_type!r}; expected 'pi05' or 'starvla'.")
+    full = policies["full"]
     for variant in ("static", "router-only"):
-        _share_base_weights(policies["full"], policies[variant], ROUTING_PREFIX)
-    for variant in ("router-only",):
-        routing = {k: v for k, v in policies["full"].state_dict().items() if k.startswith(ROUTING_PREFIX)}
-        policies[variant].load_state_dict(routing, strict=False)
-    return {v: policies[v].to(device) for v in TIMED_VARIANTS}, batch
+        _share_base_weights(full, policies[variant])
+    routing = {k: v for k, v in full.state_dict().items() if full.is_routing_key(k)}
+    policies["router-only"].load_state_dict(routing, strict=False)
+    return {v: policies[v].to(device) for v in TIMED_VARIANTS}, lambda: workloads.example_batch(full, device)
 
 
 def measure_latency(

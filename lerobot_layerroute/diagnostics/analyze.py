@@ -21,30 +21,14 @@ from typing import Any
 
 import numpy as np
 
-from .bins import BIN_NAMES, GROUPS, BinLayout, consecutive_bins, pi05_layout, starvla_layout
+from .bins import BinLayout, layout_from_routing
 from .plots import plot_routing_heatmap, plot_site_diagnostics, plot_suite_heatmaps
 from .report import aggregate_routing, weights_from_recorder
 
 
 def layout_for(policy: Any) -> BinLayout:
-    """The bin layout of a routed policy: the paper's when the sizes match, else per-site bins."""
-    config = policy.config
-    if config.type == "pi05_layerroute":
-        depth = len(policy.model.layerroute.sites)
-        layers = tuple(config.routing.vlm_layers)
-        if len(layers) == 6 and depth % 6 == 0:
-            return pi05_layout(layers, depth)
-        sites = list(range(depth))
-        from .bins import pi05_site_slots
-
-        slots = pi05_site_slots(layers, depth) if len(layers) == 6 else {}
-        return BinLayout({f"S{s}": (s,) for s in sites}, {}, slots, max(6, len(layers)), "pi05")
-    sites = sorted(int(b) for b in policy.model.route.routers)
-    if len(sites) == 18 and len(config.routing.vlm_layers) == 6:
-        return starvla_layout()
-    if len(sites) % 6 == 0 and len(config.routing.vlm_layers) == 6:
-        return BinLayout(consecutive_bins(sites, BIN_NAMES), dict(GROUPS), {}, 6, "starvla")
-    return BinLayout({f"S{s}": (s,) for s in sites}, {}, {}, len(config.routing.vlm_layers), "starvla")
+    """The bin layout of a routed policy, from its ``routing_layout()`` (:func:`layout_from_routing`)."""
+    return layout_from_routing(policy.routing_layout())
 
 
 def suite_of(frame: Mapping[str, Any], suites: Mapping[str, Mapping[str, Sequence]] | None) -> str | None:
@@ -108,21 +92,22 @@ def analyze(
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
-    import lerobot_layerroute.plugin  # noqa: F401  (registers the policy types)
+    from lerobot_layerroute.plugin import register_plugins
 
+    register_plugins()
     policy_path = Path(policy_path)
     if not (policy_path / "config.json").is_file():
         raise FileNotFoundError(f"{policy_path} is not a saved policy directory (no config.json).")
     config = PreTrainedConfig.from_pretrained(policy_path)
-    if config.type not in ("pi05_layerroute", "starvla_layerroute"):
-        raise ValueError(
-            f"{policy_path} holds a {config.type!r} policy, which has no LayerRoute router to analyse."
-        )
-    if not config.routing.router:
-        raise ValueError(f"{policy_path} has routing.router=false: there are no routing weights to analyse.")
     if device is not None:
         config.device = device
     policy = get_policy_class(config.type).from_pretrained(policy_path, config=config)
+    if not callable(getattr(policy, "routing_layout", None)):
+        raise ValueError(
+            f"{policy_path} holds a {config.type!r} policy, which has no LayerRoute router to analyse."
+        )
+    if not policy.routing_layout().routers:
+        raise ValueError(f"{policy_path} has routing.router=false: there are no routing weights to analyse.")
     preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(policy_path))
     dataset = LeRobotDataset(dataset_repo_id, root=dataset_root)
     weights = collect_weights(policy, preprocessor, dataset, suites, max_samples, progress=progress)

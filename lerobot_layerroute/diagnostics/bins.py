@@ -51,9 +51,6 @@ STARVLA_BINS: dict[str, tuple[int, ...]] = {
     "L2": (30, 32, 34),
 }
 
-#: Default pi0.5 VLM memory locations (App. Table 8): outputs after these PaliGemma layers.
-PI05_STORED_LAYERS: tuple[int, ...] = (2, 5, 8, 11, 14, 17)
-
 
 @dataclass(frozen=True)
 class BinLayout:
@@ -163,9 +160,7 @@ def consecutive_bins(sites: Sequence[int], names: Sequence[str] = BIN_NAMES) -> 
     return {n: tuple(sites[i * per : (i + 1) * per]) for i, n in enumerate(names)}
 
 
-def pi05_site_slots(
-    stored_layers: Sequence[int] = PI05_STORED_LAYERS, depth: int = 18
-) -> dict[int, tuple[int, ...]]:
+def pi05_site_slots(stored_layers: Sequence[int], depth: int) -> dict[int, tuple[int, ...]]:
     """Slot label of every candidate of every pi0.5 expert layer (online causal memory).
 
     Uses the same candidate rule and slot labels as the policy
@@ -178,7 +173,7 @@ def pi05_site_slots(
     }
 
 
-def pi05_layout(stored_layers: Sequence[int] = PI05_STORED_LAYERS, depth: int = 18) -> BinLayout:
+def pi05_layout(stored_layers: Sequence[int], depth: int) -> BinLayout:
     """pi0.5: expert layers ``0..depth-1`` in six consecutive bins ({0,1,2}, {3,4,5}, ... for 18).
 
     Sites carry their online-memory slot labels (:func:`pi05_site_slots`); early sites see
@@ -190,6 +185,24 @@ def pi05_layout(stored_layers: Sequence[int] = PI05_STORED_LAYERS, depth: int = 
     return BinLayout(
         consecutive_bins(range(depth)), dict(GROUPS), pi05_site_slots(stored_layers, depth), NUM_SLOTS, "pi05"
     )
+
+
+def layout_from_routing(routing: Any) -> BinLayout:
+    """The bins of a policy's ``routing_layout()`` (a :class:`~lerobot_layerroute.routing.RoutingLayout`).
+
+    With six memory slots and a site count divisible by six, the router sites in network
+    order form the paper's six bins E1..L2 (StarVLA-pi's 18 sites give :data:`STARVLA_BINS`,
+    pi0.5's 18 layers {0,1,2}, {3,4,5}, ...); otherwise every site is its own bin (no groups).
+    Each site keeps its candidates' slot labels.
+    """
+    sites = routing.router_sites
+    if not sites:
+        raise ValueError(f"The {routing.policy_type} configuration has no router sites to bin.")
+    slots = {s.index: tuple(s.slots) for s in routing.routers}
+    name = routing.policy_type.removesuffix("_layerroute")
+    if routing.num_slots == NUM_SLOTS and len(sites) % len(BIN_NAMES) == 0:
+        return BinLayout(consecutive_bins(sites), dict(GROUPS), slots, NUM_SLOTS, name)
+    return BinLayout({f"S{s}": (s,) for s in sites}, {}, slots, routing.num_slots, name)
 
 
 def to_slots(weights: Any, labels: Sequence[int], num_slots: int = NUM_SLOTS) -> np.ndarray:

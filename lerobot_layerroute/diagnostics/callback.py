@@ -3,22 +3,20 @@
 On a firing step it records the router weights of that step's own training forward
 (``policy.record_routing()``, main process), aggregates them (:func:`aggregate_routing`)
 and logs ``routing/mean_normalized_entropy``, ``routing/mean_deficit``,
-``routing/deficit/<bin>``, ``routing/mds`` and ``routing/js/<pair>`` to the trainer's JSONL
-metrics file and to Weights & Biases (with the heatmap as an image; offline mode works);
-the PNG is also written under ``<output_dir>/routing/``. Other steps cost one modulo test;
-without the callback nothing runs at all.
+``routing/deficit/<bin>``, ``routing/mds`` and ``routing/js/<pair>`` through
+``trainer.log`` (the trainer's JSONL metrics file and Weights & Biases, with the heatmap as
+the image ``routing/heatmap``; offline mode works); the PNG is also written under
+``<output_dir>/routing/``. Other steps cost one modulo test; without the callback nothing
+runs at all (``lerobot-layerroute-train --routing_diagnostics_freq=N`` adds it, 0 does not).
 """
 
 from __future__ import annotations
 
 import contextlib
-import json
-import logging
 import math
 from pathlib import Path
-from typing import Any
 
-from lerobot_layerroute.training.callbacks import Callback, MetricsLogger
+from lerobot_layerroute.training.callbacks import Callback
 
 from .plots import plot_routing_heatmap
 from .report import RoutingReport, aggregate_routing, weights_from_recorder
@@ -59,34 +57,20 @@ class RoutingDiagnostics(Callback):
         report = aggregate_routing(
             {"train": weights_from_recorder(recorder)}, layout_for(trainer.unwrapped_policy)
         )
-        record = {"step": trainer.step, **routing_scalars(report)}
-        self.history.append(record)
-        image = None
+        scalars = routing_scalars(report)
+        self.history.append({"step": trainer.step, **scalars})
+        images = None
         if self.heatmap and self.output_dir is not None:
-            image = plot_routing_heatmap(
+            png = plot_routing_heatmap(
                 report, Path(self.output_dir) / "routing" / f"heatmap_{trainer.step:06d}.png"
             )
-        self._log(trainer, record, image)
+            images = {"routing/heatmap": png}
+        trainer.log(scalars, images=images, step=trainer.step)
 
     def on_exception(self, trainer, exception):
         if self._context is not None:
             self._context.__exit__(None, None, None)
             self._context = self._recorder = None
-
-    @staticmethod
-    def _log(trainer, record: dict[str, Any], image: Path | None) -> None:
-        logger = next((cb for cb in trainer.callbacks if isinstance(cb, MetricsLogger)), None)
-        if logger is None:
-            logging.info("routing diagnostics: %s", json.dumps(record))
-            return
-        logger.write_record(record)
-        if logger.wandb is not None:
-            payload: dict[str, Any] = {k: v for k, v in record.items() if k != "step"}
-            logger.wandb.log_dict(payload, step=trainer.step)
-            if image is not None:
-                import wandb
-
-                wandb.log({"routing/heatmap": wandb.Image(str(image))}, step=trainer.step)
 
 
 def routing_scalars(report: RoutingReport) -> dict[str, float]:

@@ -11,13 +11,6 @@ Importing this package registers ``--env.type=gymnasium_robotics``
 * :mod:`.record`: ``lerobot-layerroute-record``, expert rollouts into a LeRobotDataset v3.
 """
 
-import os
-
-# MuJoCo picks its OpenGL backend when it is first imported: on a headless machine (no
-# DISPLAY) default to software EGL, as `MUJOCO_GL=egl` would, unless the user chose one.
-if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-    os.environ["MUJOCO_GL"] = "egl"
-
 from .configs import ENV_TYPE, GymnasiumRoboticsEnv
 from .features import FeatureMismatchError, check_policy_fits_env, checkpoint_features
 from .tasks import TASKS, TaskSpec, get_task, supported_tasks

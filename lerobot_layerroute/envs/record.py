@@ -247,9 +247,6 @@ def parse_config(argv: Sequence[str] | None = None) -> RecordConfig:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import os
-
-    os.environ.setdefault("MUJOCO_GL", "egl")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
     cfg = parse_config(argv)
     try:

@@ -15,6 +15,7 @@ rollout reads ``batch["task"]`` from (``env.call("task_description")``).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -168,6 +169,16 @@ class LeRobotRoboticsEnv(gym.Wrapper):
         super().close()
 
 
+def default_mujoco_gl() -> None:
+    """On a headless machine (no DISPLAY) render with software EGL unless the user chose a backend.
+
+    MuJoCo picks its OpenGL backend when it is first imported, so this runs right before the
+    environment (and with it MuJoCo) is made; an explicit ``MUJOCO_GL`` is always kept.
+    """
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
+
+
 def make_robotics_env(
     task: str,
     cameras: Sequence[str] | None = None,
@@ -180,6 +191,7 @@ def make_robotics_env(
     state_velocities: bool = True,
 ) -> LeRobotRoboticsEnv:
     """Build one wrapped environment (module-level so that async vector envs can pickle it)."""
+    default_mujoco_gl()
     import gymnasium_robotics
 
     spec = get_task(task)

@@ -1,17 +1,42 @@
-"""Pieces both routed policies share (recording routing weights, hub keyword handling,
-the compiled denoising step)."""
+"""What both routed policies share: one public surface, preset lookup, hub keyword
+handling and the compiled denoising step.
+
+The surface outside code uses (diagnostics, bench, the demo, the server), the same on
+every policy type:
+
+* ``policy.record_routing()``: a context manager capturing alpha/rho of every pass;
+* ``policy.routing_layout()``: a :class:`~lerobot_layerroute.routing.RoutingLayout`
+  (router sites, their candidates and slots, reread sites and their sources);
+* ``policy.routing_parameters()``: every parameter LayerRoute adds, by ``state_dict`` name;
+* ``policy.model.routing_parameter_counts()``: their sizes by component (``router``,
+  ``adapter``, ``reread``), also on a model built on the ``meta`` device.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import functools
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any
 
 import torch
 from torch import nn
 
-from lerobot_layerroute.routing import RoutingRecorder
+from lerobot_layerroute.routing import RoutingLayout, RoutingRecorder
+
+#: Attribute of a policy's inner model (``policy.model``) that holds every LayerRoute module.
+ROUTING_MODULE = "layerroute"
+#: ``state_dict`` prefix of every tensor LayerRoute adds (the routing parameter group).
+ROUTING_PREFIX = f"model.{ROUTING_MODULE}."
+
+
+def lookup_preset[Spec](presets: Mapping[str, Spec], name: str) -> Spec:
+    """``presets[name]``, or an error naming the known presets."""
+    try:
+        return presets[name]
+    except KeyError:
+        raise ValueError(f"Unknown policy.preset={name!r}; expected one of {', '.join(presets)}.") from None
+
 
 HUB_KWARGS = ("force_download", "resume_download", "proxies", "token", "cache_dir", "revision")
 
@@ -22,11 +47,46 @@ def pop_hub_kwargs(kwargs: dict[str, Any]) -> tuple[dict[str, Any], bool]:
     return hub, kwargs.pop("local_files_only", False)
 
 
-class RoutingRecording:
-    """Mixin: ``with policy.record_routing() as rec:`` captures alpha/rho of every pass.
+class RoutedModel:
+    """Mixin of a policy's inner model: it holds its LayerRoute modules as ``self.layerroute``.
 
-    The policy's ``model`` carries a ``recorder`` attribute that the routed layers check.
+    ``layerroute`` implements ``layout() -> RoutingLayout`` and ``components()`` (component
+    name -> its modules); ``recorder`` is the active :class:`RoutingRecorder` or None.
     """
+
+    layerroute: nn.Module
+    recorder: RoutingRecorder | None
+
+    def routing_layout(self) -> RoutingLayout:
+        return self.layerroute.layout()
+
+    def routing_parameter_counts(self) -> dict[str, int]:
+        """Parameters LayerRoute adds, by component (components without parameters left out)."""
+        counts = {
+            name: sum(p.numel() for module in modules for p in module.parameters())
+            for name, modules in self.layerroute.components().items()
+        }
+        return {name: n for name, n in counts.items() if n}
+
+
+class LayerRoutePolicy:
+    """Mixin of both policy classes: the routing surface that code outside ``policies/`` uses."""
+
+    model: RoutedModel
+
+    def routing_layout(self) -> RoutingLayout:
+        """Router and reread sites, their candidates, slots and sources (this configuration)."""
+        return self.model.routing_layout()
+
+    def routing_parameters(self) -> dict[str, nn.Parameter]:
+        """Every parameter LayerRoute adds, keyed by its ``state_dict`` name."""
+        module = getattr(self.model, ROUTING_MODULE)
+        return {f"{ROUTING_PREFIX}{name}": p for name, p in module.named_parameters()}
+
+    @staticmethod
+    def is_routing_key(key: str) -> bool:
+        """Whether a ``state_dict`` key belongs to LayerRoute (parameters and buffers)."""
+        return key.startswith(ROUTING_PREFIX)
 
     @contextlib.contextmanager
     def record_routing(self) -> Iterator[RoutingRecorder]:

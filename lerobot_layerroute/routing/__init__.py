@@ -2,6 +2,7 @@
 
 from .adapter import CrossAttentionAdapter, attention_mask
 from .config import FORCED_GROUPS, QUERY_ROUTES, ROUTE_RULES, RoutingConfig
+from .layout import RereadSite, RouterSite, RoutingLayout
 from .memory import (
     boundary_slot,
     fixed_boundaries,
@@ -22,8 +23,11 @@ __all__ = [
     "ActionStateReread",
     "CrossAttentionAdapter",
     "LayerMixtureRouter",
+    "RereadSite",
     "RoutePlan",
+    "RouterSite",
     "RoutingConfig",
+    "RoutingLayout",
     "RoutingPass",
     "RoutingRecorder",
     "attention_mask",

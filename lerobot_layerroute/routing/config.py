@@ -6,7 +6,8 @@ layers (``vlm_layers``) and action-state memory locations (``action_memory_layer
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 
 #: Route rules compared in the paper (Table 7, App. Table 11, "Ablation Details").
 ROUTE_RULES: tuple[str, ...] = (
@@ -38,10 +39,12 @@ class RoutingConfig:
     router: bool = True
     reread: bool = True
     route: str = "current"
-    #: VLM layers (zero-based, "after layer n") whose outputs enter the routing memory.
-    vlm_layers: list[int] = field(default_factory=list)
-    #: Action-module layers after which the post-FFN action state is retained for reread.
-    action_memory_layers: list[int] = field(default_factory=list)
+    #: VLM layers (zero-based, "after layer n") whose outputs enter the routing memory;
+    #: None: the policy preset's (App. Table 8).
+    vlm_layers: list[int] | None = None
+    #: Action-module layers after which the post-FFN action state is retained for reread
+    #: (an empty list keeps only the initial and current states); None: the preset's.
+    action_memory_layers: list[int] | None = None
     #: Width of the shared router space (d_sel, §4.1).
     d_sel: int = 256
     #: Seed of the fixed nonzero vector c0 used by ``route=independent``.
@@ -57,13 +60,21 @@ class RoutingConfig:
         if self.d_sel <= 0:
             raise ValueError(f"routing.d_sel must be positive, got {self.d_sel}.")
 
+    def with_defaults(self, vlm_layers: Sequence[int], action_memory_layers: Sequence[int]) -> None:
+        """Fill the layer lists left at None with a preset's (explicit lists are kept)."""
+        if self.vlm_layers is None:
+            self.vlm_layers = list(vlm_layers)
+        if self.action_memory_layers is None:
+            self.action_memory_layers = list(action_memory_layers)
+
     def validate_layers(self, vlm_depth: int | None, action_depth: int) -> None:
         """Check the configured indices against the backbone depths (clear errors).
 
         ``vlm_depth=None`` checks the VLM indices' form only (the depth is known once the
-        VLM is loaded).
+        VLM is loaded). Call :meth:`with_defaults` first.
         """
         if self.router:
+            _check_resolved("routing.vlm_layers", self.vlm_layers)
             _check_indices("routing.vlm_layers", self.vlm_layers, vlm_depth, "VLM")
             if self.route in FORCED_GROUPS and len(self.vlm_layers) != 6:
                 raise ValueError(
@@ -72,6 +83,7 @@ class RoutingConfig:
                 )
         if self.reread:
             # An empty list is allowed: the reread then reads the initial and current states.
+            _check_resolved("routing.action_memory_layers", self.action_memory_layers)
             _check_indices(
                 "routing.action_memory_layers",
                 self.action_memory_layers,
@@ -83,6 +95,11 @@ class RoutingConfig:
     @property
     def is_native(self) -> bool:
         return not self.router and not self.reread
+
+
+def _check_resolved(name: str, indices: list[int] | None) -> None:
+    if indices is None:
+        raise ValueError(f"{name} is None here: RoutingConfig.with_defaults fills it from the preset first.")
 
 
 def _check_indices(

@@ -47,11 +47,10 @@ class ServedPolicy:
     def __init__(self, checkpoint: str | Path, device: str = "cpu", seed: int | None = None) -> None:
         from lerobot.configs import FeatureType, PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-        from lerobot.utils.import_utils import register_third_party_plugins
 
-        import lerobot_layerroute.plugin  # noqa: F401  (this project's policy types)
+        from lerobot_layerroute.plugin import register_plugins
 
-        register_third_party_plugins()  # any other installed lerobot_policy_* plugin
+        register_plugins()  # this project's policy types and any other installed LeRobot plugin
 
         self.checkpoint = Path(checkpoint)
         if not (self.checkpoint / "config.json").is_file():

@@ -1,4 +1,8 @@
-"""Offline test helpers: a tiny tokenizer and small LeRobot datasets built on the spot.
+"""Offline helpers of the tests and the demo, built on the spot.
+
+A tiny tokenizer and Qwen-VL checkpoints (``tokenizer``, ``qwen_vl``), small LeRobot datasets
+(``datasets``), untrained policy checkpoints (``checkpoints``) and the ``lerobot-train`` /
+``lerobot-eval`` command lines with a subprocess runner (``commands``).
 
 Nothing here downloads anything; every helper is deterministic given its arguments.
 Names are imported lazily so that ``import lerobot_layerroute.testing`` stays cheap.
@@ -17,6 +21,15 @@ _EXPORTS = {
     "record_pusht_dataset": "datasets",
     "build_tiny_qwen3_vl": "qwen_vl",
     "build_tiny_qwen2_5_vl": "qwen_vl",
+    "save_initial_checkpoint": "checkpoints",
+    "DATASET_REPO_ID": "commands",
+    "OFFLINE_ENV": "commands",
+    "lerobot_eval_command": "commands",
+    "lerobot_executable": "commands",
+    "lerobot_train_command": "commands",
+    "parse_losses": "commands",
+    "run_streaming": "commands",
+    "subprocess_env": "commands",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -13,7 +13,8 @@ resized to 64x64 = 4x4 patches = **4 vision tokens** after the 2x2 merge.
 windowed vision attention, no deepstack); a 56x56 image gives 4 vision tokens there too.
 
 The tokenizer is a WordPiece tokenizer built explicitly with the ``tokenizers`` library
-(no trainer, byte-for-byte deterministic): single characters (alone and as ``##``
+(:func:`lerobot_layerroute.testing.tokenizer.build_wordpiece_backend`: no trainer,
+byte-for-byte deterministic): single characters (alone and as ``##``
 continuations), the words of a few robot-task texts plus ``vocab_texts``, at most
 :data:`MAX_BASE_VOCAB` entries, followed by the Qwen-VL special tokens
 (:data:`QWEN_SPECIAL_TOKENS`). The config's ``image_token_id`` / ``video_token_id`` /
@@ -25,8 +26,6 @@ carries a small Qwen-style chat template (``<|im_start|>user\\n<|vision_start|><
 
 from __future__ import annotations
 
-import string
-from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -82,24 +81,14 @@ CHAT_TEMPLATE = (
 
 
 def _build_backend(texts: Sequence[str]):
-    from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
+    from tokenizers import AddedToken
 
-    pre_tokenizer = pre_tokenizers.BertPreTokenizer()
-    chars = [c for c in string.printable if not c.isspace()]
-    base = list(dict.fromkeys([UNK, *chars, *(f"##{c}" for c in chars)]))
+    from .tokenizer import build_wordpiece_backend, character_tokens
 
-    counts: Counter[str] = Counter()
-    for text in (*BASE_TEXTS, *texts):
-        counts.update(word for word, _ in pre_tokenizer.pre_tokenize_str(text))
-    seen = set(base)
-    words = [w for w, _ in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])) if w not in seen]
-    vocab_list = base + words[: max(0, MAX_BASE_VOCAB - len(base))]
-    vocab = {token: i for i, token in enumerate(vocab_list)}
-
-    tokenizer = Tokenizer(models.WordPiece(vocab=vocab, unk_token=UNK, max_input_chars_per_word=100))
-    tokenizer.pre_tokenizer = pre_tokenizer
-    tokenizer.decoder = decoders.WordPiece(prefix="##")
-    # Appended after the regular vocabulary (ids len(vocab_list) ...), never split.
+    tokenizer = build_wordpiece_backend(
+        [UNK, *character_tokens()], (*BASE_TEXTS, *texts), MAX_BASE_VOCAB, UNK
+    )
+    # Appended after the regular vocabulary (ids len(vocab) ...), never split.
     tokenizer.add_special_tokens([AddedToken(t, special=True, normalized=False) for t in QWEN_SPECIAL_TOKENS])
     return tokenizer
 
@@ -198,7 +187,7 @@ def build_tiny_qwen3_vl(
     from dataclasses import replace
 
     from lerobot_layerroute.policies.starvla_layerroute.backbone import qwen3_vl_config
-    from lerobot_layerroute.presets import STARVLA_PRESETS
+    from lerobot_layerroute.policies.starvla_layerroute.presets import STARVLA_PRESETS
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

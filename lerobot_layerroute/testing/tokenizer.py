@@ -37,29 +37,51 @@ def pi05_prompt(task: str, state_bins: Sequence[int]) -> str:
     return f"Task: {cleaned}, State: {' '.join(map(str, state_bins))};\nAction: "
 
 
-def _build_backend(texts: Sequence[str]):
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, processors
+def character_tokens() -> list[str]:
+    """Every printable non-space ASCII character, alone and then as a ``##`` continuation."""
+    chars = [c for c in string.printable if not c.isspace()]
+    return [*chars, *(f"##{c}" for c in chars)]
+
+
+def build_wordpiece_backend(base: Sequence[str], texts: Sequence[str], max_vocab: int, unk_token: str):
+    """A ``tokenizers`` WordPiece tokenizer over ``base`` plus the words of ``texts`` (no trainer).
+
+    The vocabulary is ``base`` (ordered, de-duplicated) followed by the words of ``texts``
+    (BERT pre-tokenization) not already in it, most frequent first, ties in alphabetical
+    order, cut at ``max_vocab`` entries in all; so the result is byte-for-byte deterministic.
+    The caller adds special tokens or a post-processor.
+    """
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers
 
     pre_tokenizer = pre_tokenizers.BertPreTokenizer()
-    numbers = [str(i) for i in range(256)]
-    chars = [c for c in string.printable if not c.isspace()]
-    # dict.fromkeys: ordered de-duplication (the digits are both numbers and characters).
-    base = list(dict.fromkeys([*SPECIAL_TOKENS, *numbers, *chars, *(f"##{c}" for c in chars)]))
+    # dict.fromkeys: ordered de-duplication (e.g. the digits are both numbers and characters).
+    base = list(dict.fromkeys(base))
 
     counts: Counter[str] = Counter()
-    for text in (*TEMPLATE_TEXTS, *texts):
+    for text in texts:
         counts.update(word for word, _ in pre_tokenizer.pre_tokenize_str(text))
     seen = set(base)
     words = [w for w, _ in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])) if w not in seen]
-    vocab_list = base + words[: max(0, MAX_VOCAB - len(base))]
+    vocab_list = base + words[: max(0, max_vocab - len(base))]
     vocab = {token: i for i, token in enumerate(vocab_list)}
 
-    tokenizer = Tokenizer(models.WordPiece(vocab=vocab, unk_token=UNK, max_input_chars_per_word=100))
+    tokenizer = Tokenizer(models.WordPiece(vocab=vocab, unk_token=unk_token, max_input_chars_per_word=100))
     tokenizer.pre_tokenizer = pre_tokenizer
     tokenizer.decoder = decoders.WordPiece(prefix="##")
+    return tokenizer
+
+
+def _build_backend(texts: Sequence[str]):
+    from tokenizers import processors
+
+    numbers = [str(i) for i in range(256)]
+    tokenizer = build_wordpiece_backend(
+        [*SPECIAL_TOKENS, *numbers, *character_tokens()], (*TEMPLATE_TEXTS, *texts), MAX_VOCAB, UNK
+    )
     # PaliGemma's tokenizer starts every prompt with <bos>; mimic it.
+    bos_id = tokenizer.token_to_id(BOS)
     tokenizer.post_processor = processors.TemplateProcessing(
-        single=f"{BOS} $A", pair=f"{BOS} $A $B", special_tokens=[(BOS, vocab[BOS])]
+        single=f"{BOS} $A", pair=f"{BOS} $A $B", special_tokens=[(BOS, bos_id)]
     )
     return tokenizer
 

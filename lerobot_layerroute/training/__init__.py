@@ -1,21 +1,24 @@
-"""The LayerRoute trainer: Lightning-style loop on Accelerate, DeepSpeed ZeRO recipes, rank seeding.
+"""A generic LeRobot trainer: Lightning-style loop on Accelerate, DeepSpeed ZeRO recipes, rank seeding.
 
-``lerobot-layerroute-train`` (:mod:`.cli`) takes ``lerobot-train``'s flags plus
-``--trainer.*``. Components, one job each:
+It trains any registered LeRobot policy and imports nothing policy-specific;
+``lerobot-layerroute-train`` (:mod:`lerobot_layerroute.train`) builds on it. :mod:`.cli`
+takes ``lerobot-train``'s flags plus ``--trainer.*``. Components, one job each:
 
-* :mod:`.config`     ``LayerRouteTrainConfig`` (``TrainPipelineConfig`` + ``TrainerConfig``)
+* :mod:`.config`     ``TrainConfig`` (``TrainPipelineConfig`` + ``TrainerConfig``)
 * :mod:`.strategy`   recipe -> plan -> ``Accelerator`` (single / DDP / DeepSpeed ZeRO / FSDP)
 * :mod:`.seeding`    seed + rank, worker and per-sample seeds
 * :mod:`.data`       rank-sharded, seed-only sampler and a resumable loader
 * :mod:`.optim`      AdamW over the policy's parameter groups, the policy's schedule
 * :mod:`.checkpoint` atomic checkpoints, keep-last-k, ``last``, exact resume
-* :mod:`.callbacks`  progress, metrics (JSONL, wandb), checkpointing, evaluation
+* :mod:`.runlog`     ``RunLog``: the JSONL metrics file and Weights & Biases behind ``Trainer.log``
+* :mod:`.callbacks`  progress, metrics reduction, checkpointing, evaluation, hub push
 * :mod:`.runtime`    the runtime record beside the checkpoints
-* :mod:`.trainer`    ``Trainer.fit``: the loop, with hooks and no policy-specific code
+* :mod:`.trainer`    ``Trainer.fit`` and ``Trainer.log``: the loop, with hooks and no policy-specific code
+* :mod:`.cli`        parse a ``TrainConfig`` (sub)class from the command line, dry run, fit
 """
 
 from .callbacks import Callback
-from .config import LayerRouteTrainConfig, TrainerConfig
+from .config import TrainConfig, TrainerConfig
 from .errors import (
     DatasetUnavailableError,
     RecipeError,
@@ -23,15 +26,17 @@ from .errors import (
     TrainerSetupError,
     UnknownPolicyTypeError,
 )
+from .runlog import RunLog
 from .trainer import FitResult, Trainer
 
 __all__ = [
     "Callback",
     "DatasetUnavailableError",
     "FitResult",
-    "LayerRouteTrainConfig",
     "RecipeError",
     "ResumeError",
+    "RunLog",
+    "TrainConfig",
     "Trainer",
     "TrainerConfig",
     "TrainerSetupError",

@@ -2,10 +2,12 @@
 
 Hooks run on every rank, in list order; collective work (metric reduction, checkpoints,
 evaluation) therefore happens on all ranks alike, and writing is left to the main process.
+A callback logs through ``trainer.log(metrics, images=..., step=...)`` (the trainer's
+:class:`~.runlog.RunLog`: the JSONL metrics file and, with ``--wandb.enable=true``,
+``--wandb.mode=offline`` too, Weights & Biases); no callback looks up another.
 
 * :class:`ProgressBar`: tqdm on the main process.
-* :class:`MetricsLogger`: rank-reduced metrics every ``log_freq`` steps into a JSONL file
-  and (``--wandb.enable=true``, ``--wandb.mode=offline`` too) Weights & Biases.
+* :class:`MetricsLogger`: rank-reduced training metrics every ``log_freq`` steps.
 * :class:`Checkpointing`: every ``save_freq`` steps, at the end, and when a run stops early.
 * :class:`PeriodicEvaluation`: held-out loss every ``eval_steps`` (``--dataset.eval_split``)
   and environment rollouts every ``env_eval_freq`` steps when ``--env.type`` is set.
@@ -14,7 +16,6 @@ evaluation) therefore happens on all ranks alike, and writing is left to the mai
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import resource
@@ -151,51 +152,22 @@ class ProgressBar(Callback):
 
 
 class MetricsLogger(Callback):
-    """Rank-reduced metrics every ``log_freq`` steps: JSONL file, console, Weights & Biases.
+    """Rank-reduced training metrics every ``log_freq`` steps (and after the last), via ``trainer.log``.
 
     Logged: ``loss`` (mean over ranks and the window), ``grad_norm``, every group's
     learning rate (``lr/<group>``), ``samples_per_s`` (global samples per second of the
     slowest rank), ``update_s`` / ``data_s``, peak memory, ``epoch``, and the policy's own
-    scalar outputs (``policy/<name>``).
+    scalar outputs (``policy/<name>``). Committed checkpoints go to Weights & Biases.
     """
 
-    def __init__(self, filename: str | None, log_freq: int, use_wandb: bool = False) -> None:
-        self.filename = filename
-        self.path: Path | None = None
+    def __init__(self, log_freq: int) -> None:
         self.log_freq = log_freq
-        self.use_wandb = use_wandb
-        self.wandb = None
         self._sums: dict[str, float] = {}
         self._count = 0
         self._window_start = time.perf_counter()
-        self._file = None
 
     def on_fit_start(self, trainer):
-        if trainer.is_main_process:
-            if self.filename:
-                self.path = Path(trainer.cfg.output_dir) / self.filename
-                self.path.parent.mkdir(parents=True, exist_ok=True)
-                if trainer.start_step > 0 and self.path.exists():
-                    self._drop_records_after(trainer.start_step)
-                self._file = open(self.path, "a")  # noqa: SIM115 (closed in on_fit_end)
-            if self.use_wandb:
-                from lerobot.common.wandb_utils import WandBLogger
-
-                self.wandb = WandBLogger(trainer.cfg)
         self._window_start = time.perf_counter()
-
-    def _drop_records_after(self, step: int) -> None:
-        """On resume, forget what an interrupted run logged after the checkpoint it resumes from."""
-        kept = []
-        for line in self.path.read_text().splitlines():
-            try:
-                if json.loads(line).get("step", 0) <= step:
-                    kept.append(line)
-            except json.JSONDecodeError:  # a line cut short by a kill
-                continue
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        tmp.write_text("".join(line + "\n" for line in kept))
-        tmp.replace(self.path)
 
     def on_train_batch_end(self, trainer, metrics):
         for key in ("loss", "update_s", "data_s"):
@@ -223,7 +195,7 @@ class MetricsLogger(Callback):
         if acc.num_processes > 1:
             means = acc.reduce(means, reduction="mean")
             elapsed = acc.gather(elapsed).max()  # the slowest rank sets the pace
-        record: dict[str, Any] = {"step": trainer.step, "epoch": trainer.loader.epoch}
+        record: dict[str, Any] = {"epoch": trainer.loader.epoch}
         record.update({k: float(v) for k, v in zip(keys, means.tolist())})
         grad_norm = _scalar(metrics.get("grad_norm"))
         if grad_norm is not None:
@@ -238,9 +210,6 @@ class MetricsLogger(Callback):
         self._window_start = time.perf_counter()
         if not trainer.is_main_process:
             return
-        if self._file is not None:
-            self._file.write(json.dumps(record) + "\n")
-            self._file.flush()
         lrs = " ".join(f"{k}={v:.2e}" for k, v in record.items() if k.startswith("lr/"))
         logging.info(
             "step %d | loss %.4f | grad_norm %s | %s | %.1f samples/s",
@@ -250,40 +219,15 @@ class MetricsLogger(Callback):
             lrs,
             record["samples_per_s"],
         )
-        if self.wandb is not None:
-            self.wandb.log_dict({k: v for k, v in record.items() if k != "step"}, step=trainer.step)
-
-    def write_record(self, record: Mapping[str, Any]) -> None:
-        """Append one record to the JSONL file (main process; other callbacks log through this)."""
-        if self._file is not None:
-            self._file.write(json.dumps(record, default=float) + "\n")
-            self._file.flush()
-
-    def on_validation_end(self, trainer, metrics):
-        if trainer.is_main_process:
-            self.write_record({"step": trainer.step, **{f"eval/{k}": v for k, v in metrics.items()}})
-            if self.wandb is not None:
-                self.wandb.log_dict(dict(metrics), step=trainer.step, mode="eval")
+        trainer.log(record, step=trainer.step)
 
     def on_save(self, trainer, checkpoint_dir):
-        if self.wandb is not None:
-            self.wandb.log_policy(checkpoint_dir)
+        if trainer.is_main_process:
+            trainer.run_log.log_checkpoint(checkpoint_dir)
 
     def on_fit_end(self, trainer):
         if self._count:
             self._flush(trainer, {})
-        self._close()
-
-    def on_exception(self, trainer, exception):
-        self._close()
-
-    def _close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-        if self.wandb is not None:
-            self.wandb._wandb.finish()
-            self.wandb = None
 
 
 class Checkpointing(Callback):
@@ -308,7 +252,14 @@ class Checkpointing(Callback):
 
     def save(self, trainer: Trainer) -> Path:
         path = trainer.checkpoints.save(
-            trainer, before_commit=lambda tmp: trainer.callbacks.on_save_checkpoint(trainer, tmp)
+            trainer.step,
+            trainer.accelerator,
+            trainer.policy,
+            train_config=trainer.cfg,
+            preprocessor=trainer.preprocessor,
+            postprocessor=trainer.postprocessor,
+            trainer_state=trainer.state_dict(),
+            before_commit=lambda tmp: trainer.callbacks.on_save_checkpoint(trainer, tmp),
         )
         self.last_saved_step = trainer.step
         if trainer.is_main_process:
@@ -333,6 +284,7 @@ class PeriodicEvaluation(Callback):
         if cfg.env is not None and self.env_eval_freq > 0 and trainer.step % self.env_eval_freq == 0:
             results.update(self.rollouts(trainer))
         if results:
+            trainer.log({f"eval/{k}": v for k, v in results.items()}, step=trainer.step)
             trainer.callbacks.on_validation_end(trainer, results)
 
     def heldout_loss(self, trainer: Trainer) -> float:
@@ -426,22 +378,11 @@ class HubPush(Callback):
 
 
 def default_callbacks(cfg: Any) -> list[Callback]:
-    """The callbacks every run of ``cfg`` (a ``LayerRouteTrainConfig``) gets, in order."""
+    """The callbacks every run of ``cfg`` (a ``TrainConfig``) gets, in order."""
     return [
-        MetricsLogger(
-            cfg.trainer.metrics_file, cfg.log_freq, use_wandb=bool(cfg.wandb.enable and cfg.wandb.project)
-        ),
+        MetricsLogger(cfg.log_freq),
         PeriodicEvaluation(cfg.eval_steps, cfg.env_eval_freq if cfg.env is not None else 0),
         Checkpointing(cfg.save_freq, enable=cfg.save_checkpoint),
         ProgressBar(cfg.trainer.progress_bar),
         HubPush(),
-        *_routing_diagnostics(cfg),
     ]
-
-
-def _routing_diagnostics(cfg: Any) -> list[Callback]:
-    if cfg.trainer.routing_diagnostics_freq <= 0:
-        return []  # off: not even a hook runs
-    from lerobot_layerroute.diagnostics.callback import RoutingDiagnostics
-
-    return [RoutingDiagnostics(cfg.trainer.routing_diagnostics_freq, output_dir=cfg.output_dir)]

@@ -27,7 +27,7 @@ import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from lerobot.common.train_utils import get_step_identifier
 from lerobot.utils.constants import (
@@ -38,9 +38,6 @@ from lerobot.utils.constants import (
 )
 
 from .errors import ResumeError
-
-if TYPE_CHECKING:
-    from .trainer import Trainer
 
 MANIFEST = "checkpoint.json"
 TRAINER_STATE = "trainer_state.json"
@@ -180,10 +177,26 @@ class CheckpointManager:
         found = [p for p in self.root.iterdir() if p.name.isdigit() and (p / MANIFEST).is_file()]
         return sorted(found, key=lambda p: int(p.name))
 
-    def save(self, trainer: Trainer, before_commit: Callable[[Path], None] | None = None) -> Path:
-        """Write a checkpoint of ``trainer`` at its current step (collective: call on every rank)."""
-        acc = trainer.accelerator
-        step = trainer.step
+    def save(
+        self,
+        step: int,
+        accelerator: Any,
+        policy: Any,
+        *,
+        train_config: Any,
+        preprocessor: Any = None,
+        postprocessor: Any = None,
+        trainer_state: dict[str, Any],
+        before_commit: Callable[[Path], None] | None = None,
+    ) -> Path:
+        """Write the checkpoint of ``step`` (collective: call on every rank).
+
+        ``policy`` is the prepared (wrapped) model, ``train_config`` the run's
+        ``TrainPipelineConfig`` (saved as ``train_config.json``), ``trainer_state`` what
+        ``trainer_state.json`` records; ``before_commit(tmp_dir)`` runs once every file is
+        written and before the checkpoint is renamed into place.
+        """
+        acc = accelerator
         tmp, final = self.tmp_dir(step), self.step_dir(step)
         if acc.is_main_process:
             if tmp.exists():
@@ -191,10 +204,12 @@ class CheckpointManager:
             tmp.mkdir(parents=True)
         acc.wait_for_everyone()
 
-        self._save_pretrained(trainer, tmp / PRETRAINED_MODEL_DIR)
+        self._save_pretrained(
+            acc, policy, train_config, preprocessor, postprocessor, tmp / PRETRAINED_MODEL_DIR
+        )
         acc.save_state(str(tmp / TRAINING_STATE_DIR))
         if acc.is_main_process:
-            _write_json_atomic(tmp / TRAINER_STATE, trainer.state_dict())
+            _write_json_atomic(tmp / TRAINER_STATE, trainer_state)
         acc.wait_for_everyone()
         if before_commit is not None:
             before_commit(tmp)
@@ -204,26 +219,27 @@ class CheckpointManager:
         acc.wait_for_everyone()
         return final
 
-    def _save_pretrained(self, trainer: Trainer, out: Path) -> None:
+    def _save_pretrained(
+        self, acc: Any, wrapped: Any, train_config: Any, preprocessor: Any, postprocessor: Any, out: Path
+    ) -> None:
         from accelerate.utils import DistributedType
 
-        acc = trainer.accelerator
         state_dict = None
         if acc.distributed_type == DistributedType.FSDP:
-            state_dict = acc.get_state_dict(trainer.policy)  # collective gather of the shards
+            state_dict = acc.get_state_dict(wrapped)  # collective gather of the shards
         if not acc.is_main_process:
             return
-        policy = acc.unwrap_model(trainer.policy)
+        policy = acc.unwrap_model(wrapped)
         if acc.distributed_type == DistributedType.DEEPSPEED:
             # ZeRO keeps the parameters as views into flat buffers, which safetensors refuses
             # to write; copy them out (once per tensor, so tied weights stay tied).
             state_dict = _standalone_state_dict(policy)
         policy.save_pretrained(out, state_dict=state_dict)
-        trainer.cfg.save_pretrained(out)
-        if trainer.preprocessor is not None:
-            trainer.preprocessor.save_pretrained(out)
-        if trainer.postprocessor is not None:
-            trainer.postprocessor.save_pretrained(out)
+        train_config.save_pretrained(out)
+        if preprocessor is not None:
+            preprocessor.save_pretrained(out)
+        if postprocessor is not None:
+            postprocessor.save_pretrained(out)
 
     def _commit(self, tmp: Path, final: Path, step: int) -> None:
         files = {str(p.relative_to(tmp)): p.stat().st_size for p in sorted(tmp.rglob("*")) if p.is_file()}

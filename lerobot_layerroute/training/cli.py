@@ -1,8 +1,13 @@
-"""``lerobot-layerroute-train``: LeRobot's training flags on the LayerRoute trainer.
+"""The trainer's command line: LeRobot's training flags plus ``--trainer.*``, for any policy.
 
-Run directly (one process) or under ``accelerate launch --config_file recipes/...``::
+:func:`main` parses a config class (:class:`~.config.TrainConfig` or a subclass with a
+tool's own flags), builds the trainer with the default callbacks, ``callbacks`` and those
+``extra_callbacks(cfg)`` returns, and fits. Policy types come from LeRobot's plugin
+discovery (``register_third_party_plugins``: installed ``lerobot_policy_*`` distributions).
+``lerobot-layerroute-train`` (:mod:`lerobot_layerroute.train`) is one such tool; run it
+directly (one process) or under ``accelerate launch --config_file recipes/...``::
 
-    lerobot-layerroute-train --policy.type=pi05_layerroute --dataset.repo_id=local/x \\
+    lerobot-layerroute-train --policy.type=TYPE --dataset.repo_id=local/x \\
         --dataset.root=DIR --steps=30000 --batch_size=32 --seed=7 --output_dir=outputs/run \\
         [--trainer.recipe=recipes/accelerate/ddp_8gpu.yaml] [--dry-run]
 
@@ -13,21 +18,22 @@ Set-up problems exit with status 2 and a one-line ``error:`` message before anyt
 """
 
 # No ``from __future__ import annotations`` here: LeRobot's ``parser.wrap`` reads the
-# config class from the wrapped function's annotation at runtime.
+# config class from the wrapped function's annotation at runtime (see parse_config).
 
 import contextlib
 import functools
 import json
 import logging
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 from lerobot.utils.constants import PRETRAINED_MODEL_DIR
 
+from .callbacks import Callback
 from .checkpoint import resolve_resume_checkpoint
-from .config import LayerRouteTrainConfig
+from .config import TrainConfig
 from .errors import TrainerSetupError, UnknownPolicyTypeError
 
 DRY_RUN_FLAGS = ("--dry-run", "--dry_run")
@@ -58,11 +64,9 @@ def _flag_value(args: Sequence[str], name: str) -> str | None:
 
 
 @functools.cache
-def register_plugins() -> None:
-    """This package's policy types, then every installed ``lerobot_policy_*`` plugin."""
+def _register_plugins() -> None:
+    """Every installed LeRobot plugin (``lerobot_policy_*``, ``lerobot_env_*``, ...), once."""
     from lerobot.utils.import_utils import register_third_party_plugins
-
-    import lerobot_layerroute.plugin  # noqa: F401  (registers pi05_layerroute, starvla_layerroute)
 
     register_third_party_plugins()
 
@@ -71,17 +75,16 @@ def check_policy_type(args: Sequence[str]) -> None:
     """``--policy.type`` must name a registered policy config (checked before draccus parses)."""
     from lerobot.configs import PreTrainedConfig
 
-    register_plugins()
+    _register_plugins()
     name = _flag_value(args, "policy.type")
     if name is None:
         return
     known = sorted(PreTrainedConfig.get_known_choices())
     if name not in known:
-        layerroute = [k for k in known if k.endswith("_layerroute")]
         raise UnknownPolicyTypeError(
             f"--policy.type={name} is not a registered LeRobot policy type. Registered: {', '.join(known)}. "
-            f"(This package registers: {', '.join(layerroute) or 'none'}; other plugins are imported from "
-            "installed distributions named lerobot_policy_*.)"
+            "(Besides LeRobot's own, policy types come from installed distributions named "
+            "lerobot_policy_*, imported by LeRobot's plugin discovery.)"
         )
 
 
@@ -104,23 +107,25 @@ def prepare_resume_args(args: list[str]) -> list[str]:
     return [*args, f"--config_path={ckpt / PRETRAINED_MODEL_DIR / 'train_config.json'}"]
 
 
-def parse_config(args: Sequence[str]) -> LayerRouteTrainConfig:
-    """Parse like ``lerobot-train`` (draccus, ``--policy.path``, ``--config_path``) and validate."""
+def parse_config(args: Sequence[str], config_class: type[TrainConfig] = TrainConfig) -> TrainConfig:
+    """Parse ``config_class`` like ``lerobot-train`` (draccus, ``--policy.path``, ``--config_path``)
+    and validate it."""
     from lerobot.configs import parser
 
-    register_plugins()
+    _register_plugins()
 
-    @parser.wrap()
-    def _parse(cfg: LayerRouteTrainConfig) -> LayerRouteTrainConfig:
+    def _parse(cfg):
         return cfg
 
+    # parser.wrap reads the class to parse from the first parameter's runtime annotation.
+    _parse.__annotations__ = {"cfg": config_class, "return": config_class}
     with _argv(args):
-        cfg = _parse()
+        cfg = parser.wrap()(_parse)()
         cfg.validate()
     return cfg
 
 
-def preflight(cfg: LayerRouteTrainConfig) -> dict[str, Any]:
+def preflight(cfg: TrainConfig) -> dict[str, Any]:
     """Checks a dry run reports (a real run raises on the same problems)."""
     from .data import check_dataset_available
 
@@ -135,7 +140,7 @@ def preflight(cfg: LayerRouteTrainConfig) -> dict[str, Any]:
     return checks
 
 
-def dry_run_report(cfg: LayerRouteTrainConfig) -> dict[str, Any]:
+def dry_run_report(cfg: TrainConfig) -> dict[str, Any]:
     from .strategy import resolve_plan
 
     plan = resolve_plan(cfg)
@@ -154,25 +159,37 @@ def dry_run_report(cfg: LayerRouteTrainConfig) -> dict[str, Any]:
     }
 
 
-def main(argv: Sequence[str] | None = None, callbacks: Sequence[Any] = ()) -> int:
-    """Console entry point; ``callbacks`` are added to the trainer's defaults (for scripts and tests)."""
+def main(
+    argv: Sequence[str] | None = None,
+    callbacks: Sequence[Callback] = (),
+    *,
+    config_class: type[TrainConfig] = TrainConfig,
+    extra_callbacks: Callable[[Any], Sequence[Callback]] | None = None,
+) -> int:
+    """Parse ``argv`` as ``config_class``, then fit; returns the exit status.
+
+    The trainer gets its default callbacks, then ``extra_callbacks(cfg)`` (callbacks built
+    from the parsed config, e.g. from a subclass's own flags; not called for a dry run),
+    then ``callbacks`` (for scripts and tests).
+    """
     from lerobot.utils.utils import init_logging
 
     args = list(sys.argv[1:] if argv is None else argv)
     dry_run = any(a in DRY_RUN_FLAGS for a in args)
     args = [a for a in args if a not in DRY_RUN_FLAGS]
     init_logging()
-    register_plugins()
+    _register_plugins()
     try:
         check_policy_type(args)
         args = prepare_resume_args(args)
-        cfg = parse_config(args)
+        cfg = parse_config(args, config_class)
         if dry_run or cfg.trainer.dry_run:
             print(json.dumps(dry_run_report(cfg), indent=2, default=str))
             return 0
         from .trainer import Trainer
 
-        Trainer(cfg, callbacks=callbacks).fit()
+        extra = list(extra_callbacks(cfg)) if extra_callbacks is not None else []
+        Trainer(cfg, callbacks=[*extra, *callbacks]).fit()
     except (TrainerSetupError, FileExistsError) as e:
         logging.getLogger(__name__).debug("set-up error", exc_info=True)
         print(f"error: {e}", file=sys.stderr, flush=True)

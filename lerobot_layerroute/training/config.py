@@ -47,9 +47,6 @@ class TrainerConfig:
     #: JSONL metrics file, relative to ``output_dir``.
     metrics_file: str = "metrics.jsonl"
     progress_bar: bool = True
-    #: Every N steps log routing entropy / deficit / MDS and the heatmap of that step's
-    #: training batch (``lerobot_layerroute.diagnostics.callback``); 0: off.
-    routing_diagnostics_freq: int = 0
     #: Print the resolved configuration and strategy, then exit (also ``--dry-run``).
     dry_run: bool = False
 
@@ -77,8 +74,12 @@ class TrainerConfig:
 
 
 @dataclass
-class LayerRouteTrainConfig(TrainPipelineConfig):
-    """``TrainPipelineConfig`` (every ``lerobot-train`` flag) plus ``--trainer.*``."""
+class TrainConfig(TrainPipelineConfig):
+    """``TrainPipelineConfig`` (every ``lerobot-train`` flag) plus ``--trainer.*``.
+
+    Subclass it to add a tool's own top-level flags (``lerobot_layerroute.train`` does) and
+    pass the subclass to ``training.cli.main(config_class=...)``.
+    """
 
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
 

@@ -25,14 +25,14 @@ from .errors import DatasetUnavailableError, TrainerSetupError
 from .seeding import sample_seed, worker_generator_seed, worker_init_fn
 
 if TYPE_CHECKING:
-    from .config import LayerRouteTrainConfig
+    from .config import TrainConfig
 
 
 def hub_offline() -> bool:
     return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in {"1", "true", "yes", "on"}
 
 
-def check_dataset_available(cfg: LayerRouteTrainConfig) -> None:
+def check_dataset_available(cfg: TrainConfig) -> None:
     """Offline, the dataset must already be on disk; say so before anything is built."""
     if not hub_offline():
         return
@@ -226,9 +226,7 @@ class TrainLoader:
         self.batch_in_epoch = int(state["batch_in_epoch"])
 
 
-def build_sampler(
-    cfg: LayerRouteTrainConfig, dataset: Any, rank: int, world_size: int
-) -> ShardedEpisodeSampler:
+def build_sampler(cfg: TrainConfig, dataset: Any, rank: int, world_size: int) -> ShardedEpisodeSampler:
     if cfg.dataset.streaming:
         raise TrainerSetupError(
             "--dataset.streaming=true is not supported by lerobot-layerroute-train (the sampler must "
@@ -248,7 +246,7 @@ def build_sampler(
 
 
 def build_loader(
-    cfg: LayerRouteTrainConfig, dataset: Any, sampler: ShardedEpisodeSampler, rank: int, device: torch.device
+    cfg: TrainConfig, dataset: Any, sampler: ShardedEpisodeSampler, rank: int, device: torch.device
 ) -> TrainLoader:
     from lerobot.utils.collate import lerobot_collate_fn
 

@@ -6,7 +6,7 @@ The policy decides the groups (``get_optim_params()``: a list of ``{"params", "l
 decay 1e-8, clip 1.0 for both paper policies) supplies everything a group does not set.
 The schedule multiplies every group's own rate, so the groups keep the policy's learning
 rates once warmup ends (``layerroute_warmup_constant`` for pi0.5,
-``layerroute_warmup_cosine`` for StarVLA, see :mod:`lerobot_layerroute.optim`).
+``layerroute_warmup_cosine`` for StarVLA, see :mod:`lerobot_layerroute.policies.lr_schedules`).
 """
 
 from __future__ import annotations

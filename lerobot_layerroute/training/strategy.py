@@ -34,7 +34,7 @@ from .errors import RecipeError
 if TYPE_CHECKING:
     from accelerate import Accelerator
 
-    from .config import LayerRouteTrainConfig
+    from .config import TrainConfig
 
 _DISTRIBUTED_TYPES = {
     "NO": "single",
@@ -251,7 +251,7 @@ def _is_auto(value: Any) -> bool:
     return value is None or value == "auto"
 
 
-def resolve_plan(cfg: LayerRouteTrainConfig, env: Mapping[str, str] | None = None) -> StrategyPlan:
+def resolve_plan(cfg: TrainConfig, env: Mapping[str, str] | None = None) -> StrategyPlan:
     """Read the recipe (or the launcher's environment) and check it against the run's flags."""
     tcfg = cfg.trainer
     recipe = Recipe.from_yaml(tcfg.recipe) if tcfg.recipe else Recipe.from_environment(env)
@@ -371,7 +371,7 @@ def _fsdp_plugin(config: Mapping[str, Any]):
     return FullyShardedDataParallelPlugin(**kwargs)
 
 
-def build_accelerator(plan: StrategyPlan, cfg: LayerRouteTrainConfig) -> Accelerator:
+def build_accelerator(plan: StrategyPlan, cfg: TrainConfig) -> Accelerator:
     """An :class:`accelerate.Accelerator` that realises ``plan``."""
     from accelerate import Accelerator
     from accelerate.utils import DeepSpeedPlugin, DistributedDataParallelKwargs, InitProcessGroupKwargs

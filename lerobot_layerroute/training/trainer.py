@@ -15,6 +15,9 @@ A policy takes part through LeRobot's policy interface only:
 * ``forward(batch) -> (loss, outputs)``: the loss and a dict of logged values;
 * ``get_optim_params()`` (optional): parameter groups with their learning rates;
 * ``update()`` (optional): called after every optimization step (e.g. EMA targets).
+
+Callbacks (and scripts) log through :meth:`Trainer.log`: one JSON line per call in the
+``--trainer.metrics_file`` and, with ``--wandb.enable=true``, Weights & Biases (main process).
 """
 
 from __future__ import annotations
@@ -32,10 +35,11 @@ import torch
 from . import strategy as strategy_lib
 from .callbacks import Callback, CallbackList, default_callbacks
 from .checkpoint import CheckpointManager, read_trainer_state, resolve_resume_checkpoint
-from .config import LayerRouteTrainConfig
+from .config import TrainConfig
 from .data import build_loader, build_sampler, check_dataset_available
 from .errors import ResumeError
 from .optim import build_optimizer, build_scheduler, group_learning_rates
+from .runlog import RunLog
 from .runtime import write_runtime_record
 from .seeding import SeedRecord, seed_everything
 
@@ -63,11 +67,11 @@ def _outputs_to_metrics(outputs: Mapping[str, Any] | None) -> dict[str, Any]:
 
 
 class Trainer:
-    """Fits a LeRobot policy described by a validated :class:`LayerRouteTrainConfig`."""
+    """Fits a LeRobot policy described by a validated :class:`TrainConfig`."""
 
     def __init__(
         self,
-        cfg: LayerRouteTrainConfig,
+        cfg: TrainConfig,
         callbacks: Sequence[Callback] = (),
         *,
         use_default_callbacks: bool = True,
@@ -94,6 +98,8 @@ class Trainer:
         self.loader = None
         self.engine_info: dict[str, Any] = {}
         self.resumed_from: Path | None = None
+        #: Where :meth:`log` writes; opened at the end of :meth:`setup` on the main process.
+        self.run_log = RunLog()
 
     # ------------------------------------------------------------------ views
     @property
@@ -130,6 +136,19 @@ class Trainer:
             "rank_seeds": self.seeds.per_rank,
             "rank_seeding": self.seeds.rank_seeding,
         }
+
+    def log(
+        self, metrics: Mapping[str, Any], images: Mapping[str, Path] | None = None, step: int | None = None
+    ) -> None:
+        """Log ``metrics`` (and ``images``, PNG paths) at ``step`` (default: the current step).
+
+        On the main process: one record ``{"step": step, **metrics}`` appended to the JSONL
+        metrics file and, when enabled, the same to Weights & Biases (images as
+        ``wandb.Image``). Elsewhere nothing happens, so callbacks may call it on every rank.
+        """
+        if not self.is_main_process:
+            return
+        self.run_log.log(metrics, step=self.step if step is None else step, images=images)
 
     # ------------------------------------------------------------------- fit
     def fit(self) -> FitResult:
@@ -213,6 +232,8 @@ class Trainer:
         self.engine_info = strategy_lib.describe_engine(acc, self.policy, self.optimizer)
         self._write_runtime_record()
         if acc.is_main_process:
+            self._open_run_log()
+        if acc.is_main_process:
             logger.info(
                 "strategy %s: %d process(es) x batch %d x accumulation %d = global batch %d, precision %s; %s",
                 self.plan.strategy,
@@ -223,6 +244,15 @@ class Trainer:
                 self.plan.mixed_precision,
                 self.engine_info,
             )
+
+    def _open_run_log(self) -> None:
+        cfg = self.cfg
+        filename = cfg.trainer.metrics_file
+        self.run_log.open(
+            Path(cfg.output_dir) / filename if filename else None,
+            resume_step=self.start_step,
+            wandb_config=cfg if cfg.wandb.enable and cfg.wandb.project else None,
+        )
 
     def _check_resume(self) -> dict[str, Any]:
         cfg = self.cfg
@@ -408,8 +438,10 @@ class Trainer:
     def teardown(self, synchronize: bool = True) -> None:
         """End training; after a failure, skip the barrier (other ranks may be gone)."""
         if self.accelerator is None:
+            self.run_log.close()
             return
         try:
+            self.run_log.close()
             if synchronize:
                 self.accelerator.wait_for_everyone()
                 self.accelerator.end_training()

@@ -12,16 +12,17 @@ from dataclasses import dataclass, field, fields
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.optim import AdamWConfig
-from lerobot.policies.pi05.configuration_pi05 import DEFAULT_IMAGE_SIZE, PI05Config
+from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from lerobot_layerroute.optim import ScaledWarmupConstantSchedulerConfig
-from lerobot_layerroute.presets import PRESETS, BackboneSpec, get_preset
+from lerobot_layerroute.policies.common import lookup_preset
+from lerobot_layerroute.policies.lr_schedules import ScaledWarmupConstantSchedulerConfig
 from lerobot_layerroute.routing import RoutingConfig
 
-#: The paper's pi0.5 memory layers: VLM outputs stored after PaliGemma layers 2, 5, ..., 17
-#: and action states retained after expert layers 2, 5, ..., 17 (App. Table 8).
-PI05_PAPER_LAYERS = [2, 5, 8, 11, 14, 17]
+from .presets import PI05_PRESETS, PI05BackboneSpec
+
+#: Parameter groups of ``get_optim_params`` (App. Table 8: one learning rate for both).
+PARAMETER_GROUPS = ("base", "routing")
 
 
 @PreTrainedConfig.register_subclass("pi05_layerroute")
@@ -32,7 +33,7 @@ class PI05LayerRouteConfig(PI05Config):
     preset: str = "full"
     #: Hub id or local directory of the tokenizer used by the processor pipeline.
     tokenizer_name: str = "google/paligemma-3b-pt-224"
-    #: Router / reread switches, route rule and memory layers (empty lists take the preset's).
+    #: Router / reread switches, route rule and memory layers (None takes the preset's).
     routing: RoutingConfig = field(default_factory=RoutingConfig)
     #: Heads of the per-layer action-to-VLM cross-attention adapter (App.: H = 8).
     adapter_heads: int = 8
@@ -43,28 +44,33 @@ class PI05LayerRouteConfig(PI05Config):
     #: static shapes), with LeRobot's ``compile_mode``; the prefix stays eager. Narrower than
     #: ``compile_model`` (LeRobot's: all of ``sample_actions`` and the training ``forward``).
     compile_denoise_step: bool = False
+    #: Camera frames are resized (with padding) to this; None: the preset's size (224 at ``full``).
+    image_resolution: tuple[int, int] | None = None
 
     # The paper's pi0.5 schedule (App. "Optimization details", Table 8).
     optimizer_lr: float = 5e-5
-    #: Learning rate of the adapter + routing parameter group (None: same as optimizer_lr).
-    optimizer_routing_lr: float | None = None
+    #: Learning rates of parameter groups that differ from ``optimizer_lr``, by group name
+    #: (``base``, ``routing``: the adapter + routing parameters), e.g. ``{"routing": 1e-4}``.
+    optimizer_group_lrs: dict[str, float] = field(default_factory=dict)
     optimizer_weight_decay: float = 1e-8
     scheduler_warmup_steps: int = 5_000
     #: Training length the warmup is specified for; shorter runs scale the warmup down.
     scheduler_reference_steps: int = 30_000
 
     def __post_init__(self) -> None:
-        if self.preset not in PRESETS:
-            raise ValueError(f"Unknown policy.preset={self.preset!r}; expected one of {', '.join(PRESETS)}.")
         spec = self.backbone_spec
-        if tuple(self.image_resolution) == (DEFAULT_IMAGE_SIZE, DEFAULT_IMAGE_SIZE):
+        if self.image_resolution is None:
             self.image_resolution = (spec.image_size, spec.image_size)
+        self.image_resolution = tuple(self.image_resolution)
         super().__post_init__()
-        if not self.routing.vlm_layers:
-            self.routing.vlm_layers = list(spec.pi05_vlm_layers)
-        if not self.routing.action_memory_layers:
-            self.routing.action_memory_layers = list(spec.pi05_action_memory_layers)
-        self.routing.validate_layers(vlm_depth=spec.vlm.depth, action_depth=spec.expert.depth)
+        self.routing.with_defaults(spec.vlm_layers, spec.action_memory_layers)
+        self.routing.validate_layers(vlm_depth=spec.vlm_depth, action_depth=spec.action_depth)
+        unknown = sorted(set(self.optimizer_group_lrs) - set(PARAMETER_GROUPS))
+        if unknown:
+            raise ValueError(
+                f"policy.optimizer_group_lrs has unknown group(s) {unknown}; the groups are "
+                f"{list(PARAMETER_GROUPS)}."
+            )
         if self.adapter_heads < 1 or spec.expert.width % self.adapter_heads:
             raise ValueError(
                 f"policy.adapter_heads={self.adapter_heads} must divide the expert width {spec.expert.width}."
@@ -79,12 +85,12 @@ class PI05LayerRouteConfig(PI05Config):
         return cls(**values)
 
     @property
-    def backbone_spec(self) -> BackboneSpec:
-        return get_preset(self.preset)
+    def backbone_spec(self) -> PI05BackboneSpec:
+        return lookup_preset(PI05_PRESETS, self.preset)
 
-    @property
-    def routing_lr(self) -> float:
-        return self.optimizer_lr if self.optimizer_routing_lr is None else self.optimizer_routing_lr
+    def group_learning_rates(self) -> dict[str, float]:
+        """The learning rate of every parameter group: ``optimizer_lr`` unless overridden."""
+        return {**dict.fromkeys(PARAMETER_GROUPS, self.optimizer_lr), **self.optimizer_group_lrs}
 
     def validate_features(self) -> None:
         super().validate_features()

@@ -25,15 +25,17 @@ from lerobot.policies.pi_gemma import _gated_residual, layernorm_forward
 from torch import Tensor, nn
 from transformers.models.gemma import modeling_gemma
 
-from lerobot_layerroute.presets import BackboneSpec
 from lerobot_layerroute.routing import (
     QUERY_ROUTES,
     ActionMemory,
     ActionStateReread,
     CrossAttentionAdapter,
     LayerMixtureRouter,
+    RereadSite,
     RoutePlan,
+    RouterSite,
     RoutingConfig,
+    RoutingLayout,
     RoutingRecorder,
     attention_mask,
     boundary_slot,
@@ -43,6 +45,8 @@ from lerobot_layerroute.routing import (
     reread_memory_layers,
 )
 
+from .presets import PI05BackboneSpec
+
 
 class PI05RouteSite(nn.Module):
     """The LayerRoute modules of one expert layer (any of them may be absent)."""
@@ -51,7 +55,7 @@ class PI05RouteSite(nn.Module):
         self,
         layer: int,
         routing: RoutingConfig,
-        spec: BackboneSpec,
+        spec: PI05BackboneSpec,
         adapter_heads: int,
     ) -> None:
         super().__init__()
@@ -61,8 +65,9 @@ class PI05RouteSite(nn.Module):
             reread_memory_layers(routing.action_memory_layers, layer) if routing.reread else []
         )
         self.router = self.adapter = self.reread = None
+        self.slots = tuple(boundary_slot(routing.vlm_layers, h) for h in self.boundaries)
         if routing.router:
-            slots = [boundary_slot(routing.vlm_layers, h) for h in self.boundaries]
+            slots = list(self.slots)
             self.router = LayerMixtureRouter(
                 spec.expert.width,
                 spec.vlm.width,
@@ -88,7 +93,7 @@ class RouteState:
     action_memory: ActionMemory = field(default_factory=ActionMemory)
     pooled_bank: dict[int, Tensor] = field(default_factory=dict)  # boundary -> [B, D_v] float32
     recorder: RoutingRecorder | None = None
-    #: Inference cache (:meth:`PI05LayerRoute.precompute`): each site's route plan and the
+    #: Inference cache (:meth:`PI05LayerRoute.prepare_inference`): each site's route plan and the
     #: adapter keys/values of its causally available candidates, [B, K, 2, H, T_v, d_h]
     #: (or their fixed mixture [B, 2, H, T_v, d_h] where alpha is fixed), and the SDPA mask.
     plans: dict[int, RoutePlan] = field(default_factory=dict)
@@ -99,7 +104,7 @@ class RouteState:
 class PI05LayerRoute(nn.Module):
     """All routing sites of the 18 (preset: ``depth``) expert layers."""
 
-    def __init__(self, routing: RoutingConfig, spec: BackboneSpec, adapter_heads: int = 8) -> None:
+    def __init__(self, routing: RoutingConfig, spec: PI05BackboneSpec, adapter_heads: int = 8) -> None:
         super().__init__()
         self.routing = routing
         self.sites = nn.ModuleList(
@@ -114,6 +119,30 @@ class PI05LayerRoute(nn.Module):
     @property
     def active(self) -> bool:
         return self.routing.router or self.routing.reread
+
+    def layout(self) -> RoutingLayout:
+        """Router and reread sites of every expert layer (App. "Online memory in pi0.5")."""
+        return RoutingLayout(
+            policy_type="pi05_layerroute",
+            vlm_layers=tuple(self.routing.vlm_layers),
+            routers=tuple(
+                RouterSite(site.layer, tuple(site.boundaries), site.slots)
+                for site in self.sites
+                if site.router is not None
+            ),
+            rereads=tuple(
+                RereadSite(site.layer, tuple(site.memory_layers))
+                for site in self.sites
+                if site.reread is not None
+            ),
+        )
+
+    def components(self) -> dict[str, list[nn.Module]]:
+        """The modules of each LayerRoute component (router, cross-attention adapter, reread)."""
+        return {
+            kind: [getattr(site, kind) for site in self.sites if getattr(site, kind) is not None]
+            for kind in ("router", "adapter", "reread")
+        }
 
     @property
     def pools_keys(self) -> bool:
@@ -130,7 +159,7 @@ class PI05LayerRoute(nn.Module):
                 state.pooled_bank[boundary] = masked_mean(hidden, state.vlm_mask)
 
     @torch.no_grad()
-    def precompute(self, state: RouteState) -> None:
+    def prepare_inference(self, state: RouteState) -> None:
         """Per-observation work of the inference path, shared by every Euler step.
 
         Router keys depend only on the VLM bank, so each site's :class:`RoutePlan` folds

@@ -12,6 +12,7 @@ from __future__ import annotations
 import builtins
 import dataclasses
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,19 +32,33 @@ from lerobot.utils.constants import OBS_IMAGES
 from torch import Tensor, nn
 from transformers.models.auto import CONFIG_MAPPING
 
-from lerobot_layerroute.checkpoints import load_routed_state_dict
-from lerobot_layerroute.policies.common import RoutingRecording, compiled_method, pop_hub_kwargs
-from lerobot_layerroute.presets import BackboneSpec
+from lerobot_layerroute.policies.common import (
+    ROUTING_PREFIX,
+    LayerRoutePolicy,
+    RoutedModel,
+    compiled_method,
+    pop_hub_kwargs,
+)
+from lerobot_layerroute.policies.weight_loading import load_routed_state_dict
 from lerobot_layerroute.routing import RoutingRecorder
 
 from .configuration_pi05_layerroute import PI05LayerRouteConfig
 from .layerroute_pi05 import PI05LayerRoute, RouteState, joint_routed_layer, suffix_routed_layer
-
-#: Prefix of every parameter LayerRoute adds (the adapter + routing group).
-ROUTING_PREFIX = "model.layerroute."
+from .presets import PI05BackboneSpec
 
 
-def build_paligemma_with_expert(config: PI05LayerRouteConfig, spec: BackboneSpec) -> PaliGemmaWithExpertModel:
+@dataclass
+class VLMContext:
+    """One observation's prefix pass, shared by every Euler step of the inference path."""
+
+    pad_masks: Tensor  # [B, T_v] valid prefix tokens
+    kv: list[tuple[Tensor, Tensor]]  # per VLM layer: the prefix keys and values (read-only)
+    routing: RouteState  # the VLM bank the routers read, and the inference caches
+
+
+def build_paligemma_with_expert(
+    config: PI05LayerRouteConfig, spec: PI05BackboneSpec
+) -> PaliGemmaWithExpertModel:
     """LeRobot's ``PaliGemmaWithExpertModel`` at the preset's size.
 
     The ``full`` preset is LeRobot's own constructor; other presets fill the same
@@ -105,7 +120,7 @@ def build_paligemma_with_expert(config: PI05LayerRouteConfig, spec: BackboneSpec
     return model
 
 
-class PI05LayerRoutePytorch(PI05Pytorch):
+class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
     """``PI05Pytorch`` whose layer loops carry the LayerRoute interface."""
 
     def __init__(self, config: PI05LayerRouteConfig, rtc_processor=None) -> None:
@@ -218,7 +233,7 @@ class PI05LayerRoutePytorch(PI05Pytorch):
         return F.mse_loss(u_t, v_t, reduction="none")
 
     # --------------------------------------------------------- inference path
-    def encode_prefix(self, images, img_masks, tokens, masks) -> dict[str, Any]:
+    def encode_context(self, images, img_masks, tokens, masks) -> VLMContext:
         """Run the prefix once: KV cache, pad mask and the VLM bank the routers read."""
         prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(images, img_masks, tokens, masks)
         att_4d = prepare_attention_masks_4d(make_att_2d_masks(prefix_pad_masks, prefix_att_masks))
@@ -242,12 +257,12 @@ class PI05LayerRoutePytorch(PI05Pytorch):
         for h, hidden in bank.items():
             self.layerroute.store_boundary(h, hidden, routing)
         if self.config.inference_cache:
-            self.layerroute.precompute(routing)
-        return {"pad_masks": prefix_pad_masks, "kv": kv, "routing": routing}
+            self.layerroute.prepare_inference(routing)
+        return VLMContext(pad_masks=prefix_pad_masks, kv=kv, routing=routing)
 
-    def denoise_step_routed(self, prefix: dict[str, Any], x_t: Tensor, timestep: Tensor) -> Tensor:
+    def denoise_step_routed(self, context: VLMContext, x_t: Tensor, timestep: Tensor) -> Tensor:
         """v_t of one Euler step: expert-only pass against the (read-only) prefix cache."""
-        prefix_pad_masks = prefix["pad_masks"]
+        prefix_pad_masks = context.pad_masks
         suffix_embs, suffix_pad_masks, suffix_att_masks, adarms_cond = self.embed_suffix(x_t, timestep)
         (suffix_embs,) = self._cast_like_backbone(suffix_embs)
         batch, suffix_len = suffix_pad_masks.shape
@@ -260,13 +275,13 @@ class PI05LayerRoutePytorch(PI05Pytorch):
         )
 
         route = self.layerroute
-        state = self._step_state(prefix["routing"], suffix_embs)
+        state = self._step_state(context.routing, suffix_embs)
         cos, sin = self._expert_model.rotary_emb(suffix_embs, position_ids)
         suffix = suffix_embs
         for index, (expert_layer, site) in enumerate(
             zip(self._expert_model.layers, route.sites, strict=True)
         ):
-            keys, values = prefix["kv"][index]
+            keys, values = context.kv[index]
             suffix = suffix_routed_layer(
                 suffix, keys, values, att_4d, cos, sin, adarms_cond, expert_layer, route, site, state
             )
@@ -282,12 +297,12 @@ class PI05LayerRoutePytorch(PI05Pytorch):
         if noise is None:
             shape = (tokens.shape[0], self.config.chunk_size, self.config.max_action_dim)
             noise = self.sample_noise(shape, tokens.device)
-        prefix = self.encode_prefix(images, img_masks, tokens, masks)
+        context = self.encode_context(images, img_masks, tokens, masks)
         step = self.denoise_step_routed
         if self.config.compile_denoise_step:
             step = compiled_method(self, "denoise_step_routed", self.config.compile_mode)
         return euler_integrate(
-            lambda x_t, t: step(prefix, x_t, t),
+            lambda x_t, t: step(context, x_t, t),
             noise,
             num_steps,
             rtc_processor=self.rtc_processor,
@@ -298,7 +313,7 @@ class PI05LayerRoutePytorch(PI05Pytorch):
         )
 
 
-class PI05LayerRoutePolicy(RoutingRecording, PI05Policy):
+class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
     """LeRobot policy ``pi05_layerroute`` (same public face as ``pi05``)."""
 
     config_class = PI05LayerRouteConfig
@@ -364,14 +379,12 @@ class PI05LayerRoutePolicy(RoutingRecording, PI05Policy):
 
     def get_optim_params(self) -> list[dict[str, Any]]:
         """Two parameter groups (App. Table 8): base, and adapter + routing."""
-        base, routing = [], []
+        params: dict[str, list[nn.Parameter]] = {"base": [], "routing": []}
         for name, param in self.named_parameters():
             if param.requires_grad:
-                (routing if name.startswith(ROUTING_PREFIX) else base).append(param)
-        groups = [{"params": base, "lr": self.config.optimizer_lr, "name": "base"}]
-        if routing:
-            groups.append({"params": routing, "lr": self.config.routing_lr, "name": "routing"})
-        return groups
+                params["routing" if self.is_routing_key(name) else "base"].append(param)
+        lrs = self.config.group_learning_rates()
+        return [{"params": p, "lr": lrs[name], "name": name} for name, p in params.items() if p]
 
     # ------------------------------------------------------------- inputs
     def _preprocess_images(self, batch: dict[str, Tensor]) -> tuple[list[Tensor], list[Tensor]]:
@@ -385,5 +398,3 @@ class PI05LayerRoutePolicy(RoutingRecording, PI05Policy):
                 f"(cameras present: {present}). Record them, or rename with --rename_map."
             )
         return super()._preprocess_images(batch)
-
-    # ---------------------------------------------------------- diagnostics

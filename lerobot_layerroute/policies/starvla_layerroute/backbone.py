@@ -7,8 +7,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from lerobot_layerroute.presets import QwenVLSpec
-
+from .presets import QwenVLSpec
 from .vlm import VLMNotAvailableError, load_vlm
 
 #: Qwen special tokens whose ids the model config must agree on with the tokenizer.
@@ -111,11 +110,11 @@ def build_vlm(config) -> tuple[nn.Module, Any]:
     if config.preset == "tiny":
         processor = load_processor(config.processor_name)
         ids, vocab = tokenizer_ids(processor)
-        model = AutoModelForImageTextToText.from_config(qwen3_vl_config(config.spec.vlm, ids, vocab))
+        model = AutoModelForImageTextToText.from_config(qwen3_vl_config(config.backbone_spec.vlm, ids, vocab))
         return model, processor
     if config.load_vlm_weights:
         model, processor = load_vlm(config.vlm_name_or_path)
-        if config.tokenizer_name:
+        if config.tokenizer_name is not None:
             processor = load_processor(config.tokenizer_name)
         return model, processor
     processor = load_processor(config.processor_name)

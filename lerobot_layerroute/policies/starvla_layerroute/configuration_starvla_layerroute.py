@@ -14,12 +14,16 @@ from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION
 
-from lerobot_layerroute.optim import ScaledWarmupCosineSchedulerConfig
-from lerobot_layerroute.presets import STARVLA_PRESETS, StarVLASpec
+from lerobot_layerroute.policies.common import lookup_preset
+from lerobot_layerroute.policies.lr_schedules import ScaledWarmupCosineSchedulerConfig
 from lerobot_layerroute.routing import RoutingConfig
+
+from .presets import STARVLA_PRESETS, StarVLABackboneSpec
 
 #: Parameter groups and their learning rates (paper: VLM 2.5e-5, action and routing 1e-4).
 DEFAULT_GROUP_LRS: dict[str, float] = {"vlm": 2.5e-5, "action": 1e-4, "routing": 1e-4}
+#: Parameter groups of ``get_optim_params``.
+PARAMETER_GROUPS = tuple(DEFAULT_GROUP_LRS)
 
 
 @PreTrainedConfig.register_subclass("starvla_layerroute")
@@ -30,17 +34,19 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
     preset: str = "full"
     #: VLM hub id or local directory (Qwen3-VL, Qwen2.5-VL or another VLM with the same interface).
     vlm_name_or_path: str = "Qwen/Qwen3-VL-4B-Instruct"
-    #: Processor/tokenizer hub id or directory; empty means ``vlm_name_or_path``.
-    tokenizer_name: str = ""
+    #: Processor/tokenizer hub id or directory; None: ``vlm_name_or_path``'s.
+    tokenizer_name: str | None = None
     #: Load the VLM's pretrained weights when the policy is built from scratch.
     load_vlm_weights: bool = True
+    #: Router / reread switches, route rule and memory layers (None takes the preset's).
     routing: RoutingConfig = field(default_factory=RoutingConfig)
 
     n_obs_steps: int = 1
     chunk_size: int = 16
     n_action_steps: int = 16
-    #: Images are resized to this before the VLM processor (StarVLA trains at 224).
-    image_resolution: tuple[int, int] = (224, 224)
+    #: Images are resized to this before the VLM processor; None: the preset's size
+    #: (StarVLA trains at 224, the ``full`` preset's).
+    image_resolution: tuple[int, int] | None = None
     num_inference_steps: int = 4
     #: Flow-matching time ``t = s (1 - u)``, ``u ~ Beta(alpha, beta)`` (GR00T/StarVLA).
     time_beta_alpha: float = 1.5
@@ -48,8 +54,8 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
     time_scale: float = 0.999
     #: QwenPI repeats every sample with fresh noise this many times per step.
     repeated_diffusion_steps: int = 2
-    #: DiT width; 0 follows the VLM width (QwenPI), otherwise the VLM states are projected.
-    dit_width: int = 0
+    #: DiT width; None follows the VLM width (QwenPI), otherwise the VLM states are projected.
+    dit_width: int | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -59,6 +65,8 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
         }
     )
 
+    #: Learning rates by parameter group (``vlm``, ``action``, ``routing``); groups not named
+    #: keep the paper's (:data:`DEFAULT_GROUP_LRS`), e.g. ``{"routing": 3e-4}``.
     optimizer_group_lrs: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_GROUP_LRS))
     optimizer_betas: tuple[float, float] = (0.9, 0.95)
     optimizer_eps: float = 1e-8
@@ -81,38 +89,39 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.preset not in STARVLA_PRESETS:
-            raise ValueError(
-                f"Unknown policy.preset={self.preset!r}; expected one of {', '.join(STARVLA_PRESETS)}."
-            )
-        if tuple(self.image_resolution) == (224, 224):
-            self.image_resolution = (self.spec.image_size, self.spec.image_size)
-        unknown = sorted(set(self.optimizer_group_lrs) - set(DEFAULT_GROUP_LRS))
+        spec = self.backbone_spec
+        if self.image_resolution is None:
+            self.image_resolution = (spec.image_size, spec.image_size)
+        self.image_resolution = tuple(self.image_resolution)
+        unknown = sorted(set(self.optimizer_group_lrs) - set(PARAMETER_GROUPS))
         if unknown:
             raise ValueError(
                 f"policy.optimizer_group_lrs has unknown group(s) {unknown}; the groups are "
-                f"{sorted(DEFAULT_GROUP_LRS)}."
+                f"{list(PARAMETER_GROUPS)}."
             )
-        self.optimizer_group_lrs = {**DEFAULT_GROUP_LRS, **self.optimizer_group_lrs}
-        spec = self.spec
-        if not self.routing.vlm_layers:
-            self.routing.vlm_layers = list(spec.vlm_layers)
-        if not self.routing.action_memory_layers:
-            self.routing.action_memory_layers = list(range(1, spec.num_blocks, 2))
+        self.routing.with_defaults(spec.vlm_layers, spec.action_memory_layers)
         # The VLM depth is checked when the VLM is built (any VLM id may be configured).
-        self.routing.validate_layers(vlm_depth=None, action_depth=spec.num_blocks)
+        self.routing.validate_layers(vlm_depth=None, action_depth=spec.action_depth)
+        if self.dit_width is not None and self.dit_width < 1:
+            raise ValueError(
+                f"policy.dit_width must be positive (or None to follow the VLM), got {self.dit_width}."
+            )
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size})."
             )
 
     @property
-    def spec(self) -> StarVLASpec:
-        return STARVLA_PRESETS[self.preset]
+    def backbone_spec(self) -> StarVLABackboneSpec:
+        return lookup_preset(STARVLA_PRESETS, self.preset)
+
+    def group_learning_rates(self) -> dict[str, float]:
+        """The learning rate of every parameter group: the paper's unless overridden."""
+        return {**DEFAULT_GROUP_LRS, **self.optimizer_group_lrs}
 
     @property
     def processor_name(self) -> str:
-        return self.tokenizer_name or self.vlm_name_or_path
+        return self.vlm_name_or_path if self.tokenizer_name is None else self.tokenizer_name
 
     def validate_features(self) -> None:
         if not self.image_features:
@@ -124,7 +133,7 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(
-            lr=self.optimizer_group_lrs["action"],
+            lr=self.group_learning_rates()["action"],
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,
             weight_decay=self.optimizer_weight_decay,

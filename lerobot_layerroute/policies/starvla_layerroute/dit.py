@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .presets import StarVLABackboneSpec
+
 
 def is_cross_block(index: int) -> bool:
     """Even blocks cross-attend to the VLM, odd blocks self-attend (zero-based)."""
@@ -33,15 +35,29 @@ def cross_block_indices(num_blocks: int) -> list[int]:
 class DiTSpec:
     """Sizes of the action head. ``width`` follows the VLM unless a projection is configured."""
 
-    num_blocks: int = 36
-    width: int = 2560
-    head_dim: int = 64
-    context_dim: int = 2560
-    num_future_tokens: int = 32
+    num_blocks: int
+    width: int
+    head_dim: int
+    context_dim: int
+    num_future_tokens: int
+    encoder_hidden: int  # hidden width of the state encoder and action decoder MLPs
     max_seq_len: int = 1024
-    encoder_hidden: int = 1024  # hidden width of the state encoder and action decoder MLPs
     timestep_buckets: int = 1000
     dropout: float = 0.0
+
+    @classmethod
+    def from_backbone(cls, spec: StarVLABackboneSpec, width: int) -> DiTSpec:
+        """The DiT of a preset at ``width``, reading a context of the same width."""
+        if width % spec.head_dim:
+            raise ValueError(f"The DiT width {width} is not a multiple of the head width {spec.head_dim}.")
+        return cls(
+            num_blocks=spec.num_blocks,
+            width=width,
+            head_dim=spec.head_dim,
+            context_dim=width,
+            num_future_tokens=spec.num_future_tokens,
+            encoder_hidden=spec.encoder_hidden,
+        )
 
     @property
     def num_heads(self) -> int:

@@ -24,9 +24,13 @@ from lerobot_layerroute.routing import (
     ActionMemory,
     ActionStateReread,
     LayerMixtureRouter,
+    RereadSite,
     RoutePlan,
+    RouterSite,
     RoutingConfig,
+    RoutingLayout,
     RoutingRecorder,
+    fixed_boundaries,
     masked_mean,
     mix_candidates,
     reread_memory_layers,
@@ -102,16 +106,28 @@ class StarVLALayerRoute(nn.Module):
     def reread_sources(self, block: int) -> list[int]:
         return reread_memory_layers(sorted(self.retained), block)
 
-    def prepare(
-        self, states: dict[int, Tensor], mask: Tensor, cache_keys: bool = True, inference: bool = False
-    ) -> VLMContext:
-        """Pool the candidates and project the router keys once per observation.
+    def layout(self) -> RoutingLayout:
+        """The 18 (preset: ``num_blocks / 2``) router sites over one fixed six-state cache and
+        the reread at every block (§4.3)."""
+        routers = ()
+        if self.routing.router:
+            boundaries = tuple(fixed_boundaries(self.routing.vlm_layers))
+            slots = tuple(range(len(boundaries)))
+            routers = tuple(RouterSite(b, boundaries, slots) for b in self.cross_blocks)
+        rereads = ()
+        if self.rereads is not None:
+            rereads = tuple(RereadSite(b, tuple(self.reread_sources(b))) for b in range(self.num_blocks))
+        return RoutingLayout("starvla_layerroute", tuple(self.routing.vlm_layers), routers, rereads)
+
+    def components(self) -> dict[str, list[nn.Module]]:
+        """The modules of each LayerRoute component (routers, rereads)."""
+        return {"router": list(self.routers.values()), "reread": list(self.rereads or ())}
+
+    def build_context(self, states: dict[int, Tensor], mask: Tensor, cache_keys: bool = True) -> VLMContext:
+        """Stack and pool the candidates and project the router keys once per observation.
 
         The keys depend on the VLM states only, so all denoising steps share them;
         ``cache_keys=False`` recomputes them at every site call (the direct computation).
-        With ``inference`` (and the cache) each cross block also gets its
-        :class:`~lerobot_layerroute.routing.RoutePlan`: keys folded into the query
-        projection, or the fixed alpha and its mixture for rules that ignore the action state.
         """
         context = VLMContext(states=states, mask=mask)
         if not self.routing.router:
@@ -122,13 +138,22 @@ class StarVLALayerRoute(nn.Module):
         if cache_keys and context.pooled is not None:
             for b in self.cross_blocks:
                 context.keys[b] = self.routers[str(b)].candidate_keys(context.pooled)
-        if cache_keys and inference:
-            batch, device = context.stacked.shape[0], context.stacked.device
-            for b in self.cross_blocks:
-                context.plans[b] = plan = self.routers[str(b)].plan(batch, device, context.keys.get(b))
-                if plan.alpha is not None:
-                    context.mixtures[b] = mix_candidates(plan.alpha, context.stacked)
         return context
+
+    def prepare_inference(self, context: VLMContext) -> None:
+        """Per-observation work of the inference path, shared by every denoising step.
+
+        Each cross block gets its :class:`~lerobot_layerroute.routing.RoutePlan`: the cached
+        keys folded into the query projection, or the fixed alpha and its mixture for rules
+        that ignore the action state.
+        """
+        if not self.routing.router:
+            return
+        batch, device = context.stacked.shape[0], context.stacked.device
+        for b in self.cross_blocks:
+            context.plans[b] = plan = self.routers[str(b)].plan(batch, device, context.keys.get(b))
+            if plan.alpha is not None:
+                context.mixtures[b] = mix_candidates(plan.alpha, context.stacked)
 
     def run(
         self,

@@ -20,8 +20,14 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
-from lerobot_layerroute.checkpoints import load_routed_state_dict
-from lerobot_layerroute.policies.common import RoutingRecording, compiled_method, pop_hub_kwargs
+from lerobot_layerroute.policies.common import (
+    ROUTING_PREFIX,
+    LayerRoutePolicy,
+    RoutedModel,
+    compiled_method,
+    pop_hub_kwargs,
+)
+from lerobot_layerroute.policies.weight_loading import load_routed_state_dict
 from lerobot_layerroute.routing import RoutingRecorder
 
 from .backbone import build_vlm
@@ -30,62 +36,68 @@ from .dit import DiTSpec, StarVLAActionHead
 from .layerroute_starvla import StarVLALayerRoute, VLMContext
 from .vlm import VLMHiddenStateCache
 
-#: Prefix of the parameters LayerRoute adds (its own optimizer group).
-ROUTING_PREFIX = "model.route."
 VLM_PREFIX = "model.vlm."
 
 
-class StarVLALayerRoutePytorch(nn.Module):
-    """VLM hidden-state cache + action head + LayerRoute, with the flow-matching objective."""
+class StarVLALayerRoutePytorch(RoutedModel, nn.Module):
+    """VLM hidden-state cache + action head + LayerRoute, with the flow-matching objective.
 
-    def __init__(self, config: StarVLALayerRouteConfig) -> None:
+    ``vlm`` is a built ``(model, processor)`` pair; None builds it for the preset
+    (:func:`.backbone.build_vlm`).
+    """
+
+    def __init__(self, config: StarVLALayerRouteConfig, vlm: tuple[nn.Module, Any] | None = None) -> None:
         super().__init__()
         self.config = config
-        spec = config.spec
-        model, processor = build_vlm(config)
+        spec = config.backbone_spec
+        model, processor = build_vlm(config) if vlm is None else vlm
         vlm_depth, vlm_width = _text_sizes(model)
-        config.routing.validate_layers(vlm_depth=vlm_depth, action_depth=spec.num_blocks)
-        width = config.dit_width or vlm_width
+        config.routing.validate_layers(vlm_depth=vlm_depth, action_depth=spec.action_depth)
+        width = vlm_width if config.dit_width is None else config.dit_width
         if width != vlm_width and not config.project_vlm:
             raise ValueError(
                 f"policy.dit_width={width} differs from the VLM width {vlm_width}: set policy.project_vlm=true "
-                "to project the VLM states, or policy.dit_width=0 to follow the VLM."
+                "to project the VLM states, or leave policy.dit_width unset to follow the VLM."
             )
         self.vlm_proj = nn.Linear(vlm_width, width) if width != vlm_width else None
-        self.route = StarVLALayerRoute(config.routing, spec.num_blocks, width, width, vlm_depth)
-        self.vlm = VLMHiddenStateCache(model, processor, self.route.vlm_layers)
+        self.layerroute = StarVLALayerRoute(config.routing, spec.num_blocks, width, width, vlm_depth)
+        self.vlm = VLMHiddenStateCache(model, processor, self.layerroute.vlm_layers)
         action_dim = config.output_features[ACTION].shape[0]
         state = config.input_features.get(OBS_STATE)
-        dit = DiTSpec(
-            num_blocks=spec.num_blocks,
-            width=width,
-            head_dim=spec.head_dim,
-            context_dim=width,
-            num_future_tokens=spec.num_future_tokens,
-            encoder_hidden=spec.encoder_hidden,
-        )
-        if width % spec.head_dim:
-            raise ValueError(f"The DiT width {width} is not a multiple of the head width {spec.head_dim}.")
+        dit = DiTSpec.from_backbone(spec, width)
         self.head = StarVLAActionHead(dit, action_dim, state.shape[0] if state is not None else None)
-        self.time_dist = torch.distributions.Beta(config.time_beta_alpha, config.time_beta_beta)
+        # CPU parameters: the distribution is sampled on the CPU (also when built on ``meta``).
+        self.time_dist = torch.distributions.Beta(
+            torch.tensor(config.time_beta_alpha, device="cpu"),
+            torch.tensor(config.time_beta_beta, device="cpu"),
+        )
         self.recorder: RoutingRecorder | None = None
 
-    def encode(self, images: list[list[Tensor]], instructions: list[str], inference: bool = False):
-        """Run the VLM once: cached states per layer and the valid-token mask."""
+    def encode_context(
+        self, images: list[list[Tensor]], instructions: list[str], inference: bool = False
+    ) -> VLMContext:
+        """Run the VLM once: cached states per layer, the valid-token mask and the router caches."""
         inputs = self.vlm.prepare_inputs(images, instructions)
         out = self.vlm(**inputs.to(self.head.future_tokens.weight.device))
         states = dict(zip(self.vlm.layers, out.states, strict=True))
         if self.vlm_proj is not None:
             states = {n: self.vlm_proj(v.to(self.vlm_proj.weight.dtype)) for n, v in states.items()}
         dtype = self.head.future_tokens.weight.dtype
-        states = {n: v.to(dtype) for n, v in states.items()}
-        return self.route.prepare(
-            states, out.mask, cache_keys=self.config.inference_cache, inference=inference
-        )
+        return self.context_from_states({n: v.to(dtype) for n, v in states.items()}, out.mask, inference)
 
-    def velocity(self, context, x_t: Tensor, t_discrete: Tensor, state: Tensor | None) -> Tensor:
+    def context_from_states(
+        self, states: dict[int, Tensor], mask: Tensor, inference: bool = False
+    ) -> VLMContext:
+        """The routers' context of cached VLM states (plus the inference caches when ``inference``)."""
+        cache = self.config.inference_cache
+        context = self.layerroute.build_context(states, mask, cache_keys=cache)
+        if inference and cache:
+            self.layerroute.prepare_inference(context)
+        return context
+
+    def velocity(self, context: VLMContext, x_t: Tensor, t_discrete: Tensor, state: Tensor | None) -> Tensor:
         a, temb = self.head.embed(x_t, t_discrete, state)
-        a = self.route.run(self.head, a, temb, context, self.recorder)
+        a = self.layerroute.run(self.head, a, temb, context, self.recorder)
         return self.head.decode(a, x_t.shape[1])
 
     def sample_time(self, batch: int, device: torch.device) -> Tensor:
@@ -94,7 +106,7 @@ class StarVLALayerRoutePytorch(nn.Module):
 
     def forward(self, images, instructions, state, actions, action_is_pad=None) -> Tensor:
         """Per-element flow-matching loss [R*B, H, A] (R = repeated_diffusion_steps)."""
-        context = self.encode(images, instructions)
+        context = self.encode_context(images, instructions)
         repeats = self.config.repeated_diffusion_steps
         if repeats > 1:
             context = _repeat_context(context, repeats)
@@ -113,7 +125,7 @@ class StarVLALayerRoutePytorch(nn.Module):
     @torch.no_grad()
     def sample_actions(self, images, instructions, state, noise: Tensor | None = None) -> Tensor:
         """Forward-Euler integration from noise (t = 0) to actions (t = 1)."""
-        context = self.encode(images, instructions, inference=True)
+        context = self.encode_context(images, instructions, inference=True)
         batch = len(instructions)
         if noise is None:
             shape = (batch, self.config.chunk_size, self.head.action_dim)
@@ -146,7 +158,7 @@ def _repeat_context(context: VLMContext, repeats: int) -> VLMContext:
     )
 
 
-class StarVLALayerRoutePolicy(RoutingRecording, PreTrainedPolicy):
+class StarVLALayerRoutePolicy(LayerRoutePolicy, PreTrainedPolicy):
     """LeRobot policy ``starvla_layerroute``."""
 
     config_class = StarVLALayerRouteConfig
@@ -229,11 +241,11 @@ class StarVLALayerRoutePolicy(RoutingRecording, PreTrainedPolicy):
                 continue
             if name.startswith(VLM_PREFIX):
                 groups["vlm"].append(param)
-            elif name.startswith(ROUTING_PREFIX):
+            elif self.is_routing_key(name):
                 groups["routing"].append(param)
             else:
                 groups["action"].append(param)
-        lrs = self.config.optimizer_group_lrs
+        lrs = self.config.group_learning_rates()
         return [{"params": p, "lr": lrs[name], "name": name} for name, p in groups.items() if p]
 
     @classmethod
@@ -267,5 +279,3 @@ class StarVLALayerRoutePolicy(RoutingRecording, PreTrainedPolicy):
         policy.to(config.device)
         policy.eval()
         return policy
-
-    # ------------------------------------------------------------ diagnostics
