@@ -18,7 +18,6 @@ from lerobot_layerroute.policies.starvla_layerroute.configuration_starvla_layerr
 )
 from lerobot_layerroute.routing import RoutingLayout
 
-
 #: Reread sources at sites 0..5 with states retained after layers 1 and 3: those strictly below.
 RETAINED_BELOW_SITE = {0: (), 1: (), 2: (1,), 3: (1,), 4: (1, 3), 5: (1, 3)}
 

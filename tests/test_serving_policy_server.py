@@ -8,17 +8,14 @@ untrained tiny ``pi05_layerroute`` FetchReach checkpoint (``fetch_reach_checkpoi
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
-import threading
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from serving_utils import ServerProcess
 
 from lerobot_layerroute.serving import PolicyClient, PolicyServerError, health, msgpack_numpy
-from lerobot_layerroute.testing import save_initial_checkpoint, subprocess_env
+from lerobot_layerroute.testing import save_initial_checkpoint
 
 TASK = "FetchReach-v4"
 CAMERA = "observation.images.external_camera_0"
@@ -27,42 +24,12 @@ SEED = 7
 pytestmark = pytest.mark.timeout(400)
 
 
-class _Server:
-    def __init__(self, checkpoint: Path) -> None:
-        cmd = [sys.executable, "-m", "lerobot_layerroute.serving.serve", f"--checkpoint={checkpoint}"]
-        cmd += ["--host=127.0.0.1", "--port=0", f"--seed={SEED}"]
-        self.proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=subprocess_env()
-        )
-        self.lines: list[str] = []
-        self.port: int | None = None
-        self._bound = threading.Event()
-        threading.Thread(target=self._drain, daemon=True).start()
-
-    def _drain(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line)
-            match = re.search(r"listening on ws://127\.0\.0\.1:(\d+)", line)
-            if match:
-                self.port = int(match.group(1))
-                self._bound.set()
-        self._bound.set()
-
-    def wait(self, timeout: float) -> int:
-        if not self._bound.wait(timeout) or self.port is None:
-            self.proc.kill()
-            pytest.fail("the server did not start:\n" + "".join(self.lines)[-4000:])
-        return self.port
-
-
 @pytest.fixture(scope="module")
 def server(fetch_reach_checkpoint):
-    srv = _Server(fetch_reach_checkpoint.path)
+    srv = ServerProcess(fetch_reach_checkpoint.path, f"--seed={SEED}")
     srv.wait(timeout=180)
     yield srv
-    srv.proc.terminate()
-    srv.proc.wait(timeout=30)
+    srv.stop()
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,11 @@ import torch
 
 #: Keys accepted for the instruction: LeRobot's, then openpi's.
 TASK_KEYS = ("task", "prompt")
+#: Frame-size budget: images up to this side (any checkpoint size above it too) as float32,
+#: plus this much for the instruction and framing, times the margin.
+FRAME_MAX_IMAGE_SIDE = 512
+FRAME_OVERHEAD_BYTES = 1 << 20
+FRAME_MARGIN = 2
 _CONTROL_KEY = "__ctrl__"
 
 
@@ -31,6 +36,11 @@ def _describe(value: Any) -> str:
     if isinstance(value, np.ndarray):
         return f"array of shape {tuple(value.shape)} and dtype {value.dtype}"
     return f"{type(value).__name__} {value!r}"[:120]
+
+
+def _key_list(mapping: Mapping[Any, Any], limit: int = 20) -> str:
+    keys = [str(k)[:60] for k in list(mapping)[:limit]]
+    return ", ".join(keys) + (f", ... ({len(mapping)} keys)" if len(mapping) > limit else "")
 
 
 class ServedPolicy:
@@ -99,6 +109,16 @@ class ServedPolicy:
             "task_keys": list(TASK_KEYS),
         }
 
+    def max_frame_bytes(self) -> int:
+        """The largest request frame worth reading: one observation with every camera as float32
+        at up to ``FRAME_MAX_IMAGE_SIDE`` (or the checkpoint's size), with margin."""
+        images = sum(
+            channels * max(height, FRAME_MAX_IMAGE_SIDE) * max(width, FRAME_MAX_IMAGE_SIDE) * 4
+            for channels, height, width in self.image_features.values()
+        )
+        vectors = sum(8 * int(np.prod(shape)) for shape in self.vector_features.values())
+        return FRAME_MARGIN * (images + vectors + FRAME_OVERHEAD_BYTES)
+
     # -- validation ------------------------------------------------------------------------
     def validate(self, observation: Any) -> dict[str, Any]:
         """LeRobot batch of one from an observation message, or :class:`MalformedObservationError`."""
@@ -113,7 +133,7 @@ class ServedPolicy:
             need = missing + ([] if task_key else ["task"])
             raise MalformedObservationError(
                 f"missing {', '.join(need)}; the checkpoint needs {', '.join([*expected, 'task'])} "
-                f"(got {', '.join(map(str, observation)) or 'nothing'})"
+                f"(got {_key_list(observation) or 'nothing'})"
             )
         task = observation[task_key]
         if not isinstance(task, str):
@@ -154,7 +174,10 @@ class ServedPolicy:
     @staticmethod
     def _vector(key: str, value: Any, shape: tuple[int, ...]) -> torch.Tensor:
         if isinstance(value, list):
-            value = np.asarray(value)
+            try:
+                value = np.asarray(value)
+            except (ValueError, TypeError) as e:  # ragged or mixed lists
+                raise MalformedObservationError(f"{key} is not a numeric array ({e})") from None
         if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiu":
             raise MalformedObservationError(
                 f"{key} must be a numeric array of shape {shape}, got {_describe(value)}"
@@ -192,9 +215,9 @@ class ServedPolicy:
     def control(self, message: Mapping[str, Any]) -> dict[str, Any]:
         """``{"__ctrl__": "reset" | "episode_start" | "episode_end"}``: reset the policy, acknowledge."""
         command = message.get(_CONTROL_KEY)
-        if command not in ("reset", "episode_start", "episode_end"):
+        if not isinstance(command, str) or command not in ("reset", "episode_start", "episode_end"):
             raise MalformedObservationError(
-                f"unknown {_CONTROL_KEY}={command!r}; use reset, episode_start or episode_end"
+                f"unknown {_CONTROL_KEY}={repr(command)[:80]}; use reset, episode_start or episode_end"
             )
         self.reset()
         return {"__ack__": command}

@@ -31,6 +31,13 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--port", type=int, default=8000, help="TCP port; 0 picks a free one (default: 8000)")
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     parser.add_argument(
+        "--max-frame-bytes",
+        type=int,
+        default=None,
+        help="largest request frame read; a larger one closes its connection (code 1009). Default: "
+        "derived from the checkpoint's features (every camera as float32 up to 512x512, x2)",
+    )
+    parser.add_argument(
         "--seed",
         type=int,
         default=None,
@@ -50,13 +57,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
-    server = PolicyServer(policy, host=args.host, port=args.port)
+    try:
+        server = PolicyServer(policy, host=args.host, port=args.port, max_frame_bytes=args.max_frame_bytes)
+    except ValueError as e:
+        print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
+        return 2
 
     def ready(srv: PolicyServer) -> None:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, srv.stop)
         print(f"[serve] {policy.config.type} from {policy.checkpoint}", flush=True)
+        print(f"[serve] frames up to {srv.max_frame_bytes} bytes", flush=True)
         print(f"[serve] listening on ws://{srv.host}:{srv.port}", flush=True)
 
     server.serve_forever(ready)

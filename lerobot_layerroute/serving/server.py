@@ -35,6 +35,12 @@ Message schema (every binary frame is msgpack with NumPy arrays as in :mod:`.msg
 
 5. **Health**: ``GET /healthz`` over plain HTTP answers ``200 OK`` with body ``OK``.
 
+6. **Limits**: every frame is decoded as hostile input (:class:`~.msgpack_numpy.DecodeLimits`:
+   bool/int/float dtypes only, exact shapes, bounded nesting and sizes). A frame larger than
+   ``max_frame_bytes`` (default :meth:`ServedPolicy.max_frame_bytes`, derived from the
+   checkpoint's features; ``--max-frame-bytes``) closes that connection with WebSocket
+   code 1009 before it is buffered; the server keeps serving everyone else.
+
 One inference runs at a time (a single worker thread), so seeded servers are deterministic;
 connections are served concurrently otherwise.
 """
@@ -59,8 +65,17 @@ logger = logging.getLogger(__name__)
 class PolicyServer:
     """Serve ``policy`` on ``ws://host:port`` (``port=0``: any free port, see :attr:`port`)."""
 
-    def __init__(self, policy: ServedPolicy, host: str = "127.0.0.1", port: int = 8000) -> None:
+    def __init__(
+        self,
+        policy: ServedPolicy,
+        host: str = "127.0.0.1",
+        port: int = 8000,
+        max_frame_bytes: int | None = None,
+    ) -> None:
         self.policy = policy
+        self.max_frame_bytes = policy.max_frame_bytes() if max_frame_bytes is None else int(max_frame_bytes)
+        if self.max_frame_bytes < 1:
+            raise ValueError(f"max_frame_bytes must be positive, got {self.max_frame_bytes}")
         self.host = host
         self.requested_port = port
         self.port: int | None = None
@@ -79,10 +94,8 @@ class PolicyServer:
                 raise MalformedObservationError("expected a binary msgpack frame, got a text frame")
             try:
                 request = msgpack_numpy.unpackb(message)
-            except Exception as e:
-                raise MalformedObservationError(
-                    f"the frame is not valid msgpack-numpy ({type(e).__name__}: {e})"
-                ) from e
+            except msgpack_numpy.FrameDecodeError as e:
+                raise MalformedObservationError(f"the frame is not valid msgpack-numpy: {e}") from e
             if isinstance(request, dict) and "__ctrl__" in request:
                 return msgpack_numpy.packb(self.policy.control(request))
             return msgpack_numpy.packb(self.policy.infer(request))
@@ -127,7 +140,8 @@ class PolicyServer:
             self.host,
             self.requested_port,
             compression=None,
-            max_size=None,
+            max_size=self.max_frame_bytes,
+            max_queue=2,  # frames buffered per connection while one is served
             process_request=self._health_check,
         ) as server:
             self.port = next(iter(server.sockets)).getsockname()[1]
