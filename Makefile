@@ -4,6 +4,9 @@ PYTHON ?= $(shell scripts/find_python312.sh)
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# openpi's own client (numpy<2) in a venv of its own, as a simulator-side client runs it.
+OPENPI_VENV := .venv-openpi
+OPENPI_STAMP := $(OPENPI_VENV)/.installed
 
 # Offline by design: nothing is fetched from the Hugging Face Hub.
 export HF_HUB_OFFLINE := 1
@@ -13,7 +16,7 @@ export MUJOCO_GL := egl
 export WANDB_MODE := offline
 export TORCH_EXTENSIONS_DIR := $(CURDIR)/.torch_extensions
 
-.PHONY: venv test test-all lint format demo clean
+.PHONY: venv openpi-venv test test-all lint format demo clean
 
 venv: $(STAMP)
 
@@ -22,8 +25,17 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
 	# DeepSpeed builds without CUDA ops; its CPU accelerator runs ZeRO on gloo ranks.
-	DS_BUILD_OPS=0 $(BIN)/python -m pip install -e ".[dev,sim]"
+	DS_BUILD_OPS=0 $(BIN)/python -m pip install -e ".[dev,sim,vla-eval]"
 	touch $(STAMP)
+
+openpi-venv: $(OPENPI_STAMP)
+
+# openpi-client 0.1.2 forgets to declare typing_extensions.
+$(OPENPI_STAMP):
+	@test -n "$(PYTHON)" || { echo "python3.12 is required"; exit 1; }
+	test -x $(OPENPI_VENV)/bin/python || $(PYTHON) -m venv $(OPENPI_VENV)
+	$(OPENPI_VENV)/bin/pip install openpi-client==0.1.2 typing_extensions
+	touch $(OPENPI_STAMP)
 
 lint: venv
 	$(BIN)/ruff check .
@@ -33,15 +45,15 @@ format: venv
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
-test: lint
+test: lint $(OPENPI_STAMP)
 	$(BIN)/python -m pytest
 
 # Also the heavier tests marked `slow`.
-test-all: lint
+test-all: lint $(OPENPI_STAMP)
 	$(BIN)/python -m pytest -m ""
 
 demo: venv
 	$(BIN)/lerobot-layerroute-demo
 
 clean:
-	rm -rf $(VENV) outputs .pytest_cache .ruff_cache .torch_extensions
+	rm -rf $(VENV) $(OPENPI_VENV) outputs .pytest_cache .ruff_cache .torch_extensions

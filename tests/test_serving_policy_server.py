@@ -62,7 +62,7 @@ def _malformed(good: dict) -> list[tuple[object, str]]:
     no_task = {k: v for k, v in good.items() if k != "task"}
     return [
         (no_state, "missing observation.state"),
-        ({**good, CAMERA: good[CAMERA][:32, :32]}, f"{CAMERA} must have shape (64, 64, 3)"),
+        ({**good, CAMERA: good[CAMERA][:, :, 0]}, f"{CAMERA} must be an image array (H, W, 3)"),
         ({**good, CAMERA: good[CAMERA].astype(np.float32)}, "float images must lie in [0, 1]"),
         (
             {**good, "observation.state": good["observation.state"][:15]},

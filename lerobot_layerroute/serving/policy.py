@@ -10,14 +10,21 @@ the offending key, what was expected and what came), and runs
 
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from .inputs import InputOptions, image_to_chw_float, rename_keys, resize_image, sender_names
+from .profiles import Profile, ProfileContext
+
+#: Inference precisions of ``--dtype``.
+DTYPES = ("float32", "bfloat16")
 #: Keys accepted for the instruction: LeRobot's, then openpi's.
 TASK_KEYS = ("task", "prompt")
 #: Frame-size budget: images up to this side (any checkpoint size above it too) as float32,
@@ -38,9 +45,24 @@ def _describe(value: Any) -> str:
     return f"{type(value).__name__} {value!r}"[:120]
 
 
+def _synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def _key_list(mapping: Mapping[Any, Any], limit: int = 20) -> str:
     keys = [str(k)[:60] for k in list(mapping)[:limit]]
     return ", ".join(keys) + (f", ... ({len(mapping)} keys)" if len(mapping) > limit else "")
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """Actions of a batch of observations: ``(B, chunk_size, action_dim)`` float32 each."""
+
+    actions: np.ndarray  # unnormalised (the checkpoint's postprocessor)
+    normalized_actions: np.ndarray  # the policy's output before the postprocessor
+    infer_ms: float  # validation, preprocessing, inference and postprocessing
+    model_ms: float  # the policy's own inference (``predict_action_chunk``) alone
 
 
 class ServedPolicy:
@@ -52,9 +74,24 @@ class ServedPolicy:
         device: torch device for the policy and the preprocessor's device step.
         seed: if set, ``torch.manual_seed(seed)`` before every chunk, so the flow-matching
             noise (and thus the answer) depends on the observation only.
+        dtype: ``float32`` (default) or ``bfloat16``: the policy's own bfloat16 mode where its
+            config has one (pi0.5's ``dtype``), else autocast.
+        compile_step: ``torch.compile`` the repeated denoising step (``compile_denoise_step``);
+            on CUDA with ``reduce-overhead`` (CUDA graphs).
+        inputs: frame resizing and sender key names (:class:`~.inputs.InputOptions`).
+        profile: a benchmark's observation/action conventions (:mod:`.profiles`), or None.
     """
 
-    def __init__(self, checkpoint: str | Path, device: str = "cpu", seed: int | None = None) -> None:
+    def __init__(
+        self,
+        checkpoint: str | Path,
+        device: str = "cpu",
+        seed: int | None = None,
+        dtype: str = "float32",
+        compile_step: bool = False,
+        inputs: InputOptions | None = None,
+        profile: Profile | None = None,
+    ) -> None:
         from lerobot.configs import FeatureType, PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -71,6 +108,21 @@ class ServedPolicy:
         config = PreTrainedConfig.from_pretrained(str(self.checkpoint))
         config.pretrained_path = self.checkpoint
         config.device = device
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
+        self.autocast_dtype = None
+        if dtype == "bfloat16":
+            if hasattr(config, "dtype"):
+                config.dtype = "bfloat16"  # the policy's own mixed precision (router statistics stay fp32)
+            else:
+                self.autocast_dtype = torch.bfloat16
+        if compile_step:
+            if not hasattr(config, "compile_denoise_step"):
+                raise ValueError(
+                    f"--compile needs a policy with compile_denoise_step; {config.type} has none"
+                )
+            config.compile_denoise_step = True
+            config.compile_mode = "reduce-overhead" if torch.device(device).type == "cuda" else "default"
         self.config = config
         self.policy = get_policy_class(config.type).from_pretrained(str(self.checkpoint), config=config)
         self.policy.to(device)
@@ -90,12 +142,58 @@ class ServedPolicy:
             k: tuple(f.shape) for k, f in config.input_features.items() if f.type is not FeatureType.VISUAL
         }
         self.action_shape = tuple(config.output_features["action"].shape)
+        self._set_inputs(inputs or InputOptions(), profile)
+
+    @property
+    def camera_keys(self) -> list[str]:
+        """The checkpoint's cameras, in configuration order (protocols that send image lists map onto these)."""
+        return list(self.image_features)
+
+    @property
+    def chunk_size(self) -> int:
+        return int(getattr(self.config, "chunk_size", 1) or 1)
+
+    @property
+    def n_action_steps(self) -> int:
+        return int(getattr(self.config, "n_action_steps", self.chunk_size) or self.chunk_size)
+
+    def _set_inputs(self, inputs: InputOptions, profile: Profile | None) -> None:
+        """Check ``--camera-map``/``--state-key``/``--profile`` against the checkpoint's features."""
+        unknown = {s: t for s, t in inputs.camera_map.items() if t not in self.image_features}
+        if unknown:
+            raise ValueError(
+                "--camera-map maps "
+                + ", ".join(f"{s} -> {t}" for s, t in unknown.items())
+                + f", but the checkpoint's cameras are {', '.join(self.image_features) or 'none'}"
+            )
+        self.state_feature = "observation.state" if "observation.state" in self.vector_features else None
+        if self.state_feature is None and len(self.vector_features) == 1:
+            self.state_feature = next(iter(self.vector_features))
+        if inputs.state_key and self.state_feature is None:
+            raise ValueError(
+                f"--state-key {inputs.state_key}: the checkpoint has no observation.state "
+                f"(its vector features: {', '.join(self.vector_features) or 'none'})"
+            )
+        if profile is not None:
+            profile.check(int(self.action_shape[0]))
+        self.inputs = inputs
+        self.profile = profile
+        self._senders = sender_names(inputs, self.state_feature)
+        mapped = {*inputs.camera_map, *([inputs.state_key] if inputs.state_key else [])}
+        self._profile_context = ProfileContext(
+            tuple(self.image_features), self.state_feature, frozenset(mapped)
+        )
+
+    def finish_actions(self, actions: np.ndarray) -> np.ndarray:
+        """``(B, T, D)`` postprocessed actions in the profile's controller convention (unchanged without one)."""
+        if self.profile is None:
+            return actions
+        return self.profile.transform_actions(actions, n_executed=self.n_action_steps)
 
     # -- description -----------------------------------------------------------------------
     @property
     def metadata(self) -> dict[str, Any]:
         """Sent to every client on connection (see :mod:`.server`)."""
-        chunk = int(getattr(self.config, "chunk_size", 1) or 1)
         return {
             "server": "lerobot-layerroute",
             "protocol": "openpi-msgpack-numpy",
@@ -104,8 +202,8 @@ class ServedPolicy:
             "images": {k: list(v) for k, v in self.image_features.items()},
             "vectors": {k: list(v) for k, v in self.vector_features.items()},
             "action_dim": int(self.action_shape[0]),
-            "chunk_size": chunk,
-            "n_action_steps": int(getattr(self.config, "n_action_steps", chunk) or chunk),
+            "chunk_size": self.chunk_size,
+            "n_action_steps": self.n_action_steps,
             "task_keys": list(TASK_KEYS),
         }
 
@@ -126,11 +224,15 @@ class ServedPolicy:
             raise MalformedObservationError(
                 f"an observation must be a map of feature name -> value, got {_describe(observation)}"
             )
+        if self.profile is not None:
+            observation = self.profile.transform_observation(observation, self._profile_context)
+        observation = rename_keys(observation, self.inputs, self.state_feature)
         expected = [*self.image_features, *self.vector_features]
         missing = [k for k in expected if k not in observation]
         task_key = next((k for k in TASK_KEYS if k in observation), None)
         if missing or task_key is None:
-            need = missing + ([] if task_key else ["task"])
+            need = [f"{k} (sent as {self._senders[k]})" if k in self._senders else k for k in missing]
+            need += [] if task_key else ["task"]
             raise MalformedObservationError(
                 f"missing {', '.join(need)}; the checkpoint needs {', '.join([*expected, 'task'])} "
                 f"(got {_key_list(observation) or 'nothing'})"
@@ -145,30 +247,15 @@ class ServedPolicy:
             batch[key] = self._vector(key, observation[key], shape)
         return batch
 
-    @staticmethod
-    def _image(key: str, value: Any, shape: tuple[int, ...]) -> torch.Tensor:
-        channels, height, width = shape
-        if not isinstance(value, np.ndarray) or value.ndim != 3:
-            raise MalformedObservationError(
-                f"{key} must be an image array ({height}, {width}, {channels}) uint8, got {_describe(value)}"
-            )
-        if value.shape == (height, width, channels):
-            value = np.moveaxis(value, -1, 0)
-        elif value.shape != (channels, height, width):
-            raise MalformedObservationError(
-                f"{key} must have shape ({height}, {width}, {channels}) or ({channels}, {height}, {width}), "
-                f"got {tuple(value.shape)}"
-            )
-        if value.dtype == np.uint8:
-            image = torch.from_numpy(np.array(value, dtype=np.float32) / 255.0)
-        elif value.dtype.kind == "f":
-            image = torch.from_numpy(np.array(value, dtype=np.float32))
-            if not torch.isfinite(image).all() or image.min() < 0.0 or image.max() > 1.0:
-                raise MalformedObservationError(f"{key}: float images must lie in [0, 1]")
-        else:
-            raise MalformedObservationError(
-                f"{key} must be uint8 (or float in [0, 1]), got dtype {value.dtype}"
-            )
+    def _image(self, key: str, value: Any, shape: tuple[int, ...]) -> torch.Tensor:
+        """A frame (HWC/CHW, uint8/float in [0, 1], any size) as ``(1, C, H, W)`` at the checkpoint's size."""
+        _, height, width = shape
+        label = f"{key} (sent as {self._senders[key]})" if key in self._senders else key
+        image = image_to_chw_float(label, value, shape, MalformedObservationError)
+        try:
+            image = resize_image(image, height, width, self.inputs.resize)
+        except ValueError as e:
+            raise MalformedObservationError(f"{label}: {e}") from None
         return image.unsqueeze(0)
 
     @staticmethod
@@ -192,25 +279,87 @@ class ServedPolicy:
     # -- inference -------------------------------------------------------------------------
     def reset(self) -> None:
         self.policy.reset()
+        if self.profile is not None:
+            self.profile.reset()
 
     @torch.no_grad()
-    def predict_chunk(self, batch: dict[str, Any]) -> np.ndarray:
-        """``(chunk_size, action_dim)`` unnormalised actions for a validated batch of one."""
+    def predict_batch(self, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """``(actions, normalized_actions)``, each ``(B, chunk_size, action_dim)`` float32, for a
+        validated batch: the postprocessor's output and the policy's own (normalised) output."""
+        return self._predict(batch)[:2]
+
+    def _predict(self, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:
+        """(actions, normalized_actions, model milliseconds) of a validated batch."""
         if self.seed is not None:
             torch.manual_seed(self.seed)
         processed = self.preprocessor(batch)
-        chunk = self.policy.predict_action_chunk(processed)
-        chunk = self.postprocessor(chunk)
-        return chunk[0].detach().to("cpu", torch.float32).numpy()
+        device = torch.device(self.config.device)
+        autocast = (
+            torch.autocast(device.type, dtype=self.autocast_dtype)
+            if self.autocast_dtype is not None
+            else contextlib.nullcontext()
+        )
+        _synchronize(device)
+        start = time.monotonic()
+        with autocast:
+            normalized = self.policy.predict_action_chunk(processed)
+        _synchronize(device)
+        model_ms = (time.monotonic() - start) * 1000.0
+        actions = self.postprocessor(normalized)
+        return (
+            actions.detach().to("cpu", torch.float32).numpy(),
+            normalized.detach().to("cpu", torch.float32).numpy(),
+            model_ms,
+        )
+
+    def example_observation(self) -> dict[str, Any]:
+        """A zero observation in the checkpoint's own features (for the warm-up)."""
+        observation: dict[str, Any] = {"task": "warm up"}
+        for key, (channels, height, width) in self.image_features.items():
+            observation[key] = np.zeros((height, width, channels), dtype=np.uint8)
+        for key, shape in self.vector_features.items():
+            observation[key] = np.zeros(shape, dtype=np.float32)
+        return observation
+
+    def warm_up(self, iterations: int = 2) -> float:
+        """Run ``iterations`` inferences (compilation, CUDA graphs, allocator); returns their milliseconds."""
+        start = time.monotonic()
+        for _ in range(iterations):
+            self.infer_many([self.example_observation()])
+        self.reset()
+        return (time.monotonic() - start) * 1000.0
+
+    def predict_chunk(self, batch: dict[str, Any]) -> np.ndarray:
+        """``(chunk_size, action_dim)`` unnormalised actions for a validated batch of one."""
+        return self.predict_batch(batch)[0][0]
+
+    def infer_many(self, observations: Sequence[Any]) -> BatchResult:
+        """Validate every observation (checkpoint feature names), then one batched inference.
+
+        With ``seed`` set, every observation gets the noise of a request of one (the policy runs
+        once per observation), so answers never depend on how requests were batched; without
+        it the batch runs in one forward.
+        """
+        if not observations:
+            raise MalformedObservationError("a batch needs at least one observation")
+        start = time.monotonic()
+        batches = [self.validate(observation) for observation in observations]
+        batch: dict[str, Any] = {"task": [task for b in batches for task in b["task"]]}
+        for key in batches[0]:
+            if key != "task":
+                batch[key] = torch.cat([b[key] for b in batches], dim=0)
+        outputs = [self._predict(batch)] if self.seed is None else [self._predict(b) for b in batches]
+        actions = np.concatenate([a for a, _, _ in outputs])
+        normalized = np.concatenate([n for _, n, _ in outputs])
+        model_ms = sum(ms for _, _, ms in outputs)
+        actions = self.finish_actions(actions)
+        return BatchResult(actions, normalized, (time.monotonic() - start) * 1000.0, model_ms)
 
     def infer(self, observation: Any) -> dict[str, Any]:
         """The reply to one observation message (raises :class:`MalformedObservationError`)."""
-        start = time.monotonic()
-        actions = self.predict_chunk(self.validate(observation))
-        return {
-            "actions": actions,
-            "server_timing": {"infer_ms": (time.monotonic() - start) * 1000.0},
-        }
+        result = self.infer_many([observation])
+        timing = {"infer_ms": result.infer_ms, "model_ms": result.model_ms}
+        return {"actions": result.actions[0], "server_timing": timing}
 
     def control(self, message: Mapping[str, Any]) -> dict[str, Any]:
         """``{"__ctrl__": "reset" | "episode_start" | "episode_end"}``: reset the policy, acknowledge."""

@@ -1,9 +1,10 @@
-"""``lerobot-layerroute-serve``: serve a checkpoint over WebSocket (schema: :mod:`.server`).
+"""``lerobot-layerroute-serve``: serve a checkpoint over WebSocket (schemas: :mod:`.server`, :mod:`.protocols`).
 
 ::
 
     lerobot-layerroute-serve --checkpoint outputs/train/checkpoints/last/pretrained_model \\
-        --host 127.0.0.1 --port 8000 --device cpu
+        --host 127.0.0.1 --port 8000 --device cpu [--protocol openpi|starvla|vla-eval] \\
+        [--profile libero|simplerenv-widowx|simplerenv-google] [--dtype bfloat16] [--compile]
 
 Prints ``[serve] listening on ws://HOST:PORT`` once the socket is bound (``--port 0`` picks
 a free port) and serves until interrupted (Ctrl-C / SIGTERM).
@@ -19,17 +20,43 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+#: Examples one StarVLA request may carry unless ``--max-batch-size`` says otherwise.
+STARVLA_MAX_EXAMPLES = 16
+
 
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="lerobot-layerroute-serve",
         description="Serve a LeRobot policy checkpoint (pi05_layerroute, starvla_layerroute, ...) "
-        "over WebSocket with openpi's msgpack-numpy framing.",
+        "over WebSocket to openpi clients, StarVLA's evaluators or vla-eval.",
     )
     parser.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default: 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8000, help="TCP port; 0 picks a free one (default: 8000)")
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    parser.add_argument(
+        "--dtype",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="inference precision (bfloat16: the policy's own mode where it has one, else autocast)",
+    )
+    parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="torch.compile the denoising step (CUDA graphs on cuda: mode reduce-overhead)",
+    )
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=2,
+        help="inferences run after binding and before serving; /healthz says ready only then (default: 2)",
+    )
+    parser.add_argument(
+        "--protocol",
+        choices=("openpi", "starvla", "vla-eval"),
+        default="openpi",
+        help="wire protocol: openpi's WebsocketClientPolicy (default), StarVLA's policy server, vla-eval",
+    )
     parser.add_argument(
         "--max-frame-bytes",
         type=int,
@@ -43,22 +70,95 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         default=None,
         help="reseed torch before every chunk so that answers depend on the observation only",
     )
+    parser.add_argument(
+        "--max-batch-size",
+        type=int,
+        default=None,
+        help="observations per inference: vla-eval batches sessions up to this (default 1); starvla "
+        "accepts up to this many examples per request (default 16); the frame limit grows with it",
+    )
+    parser.add_argument(
+        "--resize",
+        choices=("pad", "plain"),
+        default="pad",
+        help="frames of another size: resize-with-pad as openpi/pi0.5 (default) or a plain stretch",
+    )
+    parser.add_argument(
+        "--camera-map",
+        default=None,
+        metavar="SENDER=CHECKPOINT_KEY[,...]",
+        help="rename the sender's image keys, e.g. observation/image=observation.images.top",
+    )
+    parser.add_argument(
+        "--state-key", default=None, help="the sender's key for observation.state, e.g. observation/state"
+    )
+    parser.add_argument(
+        "--profile",
+        choices=("libero", "simplerenv-widowx", "simplerenv-google"),
+        default=None,
+        help="a benchmark's observation/action conventions (lerobot_layerroute.serving.profiles)",
+    )
+    parser.add_argument(
+        "--profile-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a profile option, e.g. rotation=axis_angle, flip=none, sticky_repeat=15 (repeatable)",
+    )
     return parser.parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .inputs import InputOptions, parse_camera_map
     from .policy import ServedPolicy
+    from .profiles import make_profile, parse_profile_options
+    from .protocols import make_protocol
     from .server import PolicyServer
 
     try:
-        policy = ServedPolicy(args.checkpoint, device=args.device, seed=args.seed)
+        inputs = InputOptions(
+            resize=args.resize, camera_map=parse_camera_map(args.camera_map), state_key=args.state_key
+        )
+        profile = make_profile(args.profile, parse_profile_options(args.profile_option))
+        policy = ServedPolicy(
+            args.checkpoint,
+            device=args.device,
+            seed=args.seed,
+            dtype=args.dtype,
+            compile_step=args.compile,
+            inputs=inputs,
+            profile=profile,
+        )
     except (FileNotFoundError, ValueError) as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
+    if args.protocol == "vla-eval":
+        try:
+            from .protocols.vla_eval import serve_vla_eval
+        except ImportError as e:  # the [vla-eval] extra is missing
+            print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
+            return 2
+        return serve_vla_eval(policy, args)
     try:
-        server = PolicyServer(policy, host=args.host, port=args.port, max_frame_bytes=args.max_frame_bytes)
+        options = {}
+        if args.protocol == "starvla":
+            options["max_examples"] = (
+                STARVLA_MAX_EXAMPLES if args.max_batch_size is None else args.max_batch_size
+            )
+        protocol = make_protocol(args.protocol, policy, **options)
+        max_frame_bytes = args.max_frame_bytes
+        if max_frame_bytes is None:  # one observation's budget per example a frame may carry
+            max_frame_bytes = policy.max_frame_bytes() * options.get("max_examples", 1)
+        server = PolicyServer(
+            policy,
+            host=args.host,
+            port=args.port,
+            max_frame_bytes=max_frame_bytes,
+            protocol=protocol,
+            warmup=args.warmup,
+        )
     except ValueError as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
@@ -67,7 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, srv.stop)
-        print(f"[serve] {policy.config.type} from {policy.checkpoint}", flush=True)
+        print(f"[serve] {policy.config.type} from {policy.checkpoint} ({args.protocol} protocol)", flush=True)
         print(f"[serve] frames up to {srv.max_frame_bytes} bytes", flush=True)
         print(f"[serve] listening on ws://{srv.host}:{srv.port}", flush=True)
 

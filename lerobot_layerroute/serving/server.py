@@ -1,6 +1,8 @@
-"""WebSocket policy server, wire-compatible with openpi's ``WebsocketClientPolicy``.
+"""WebSocket policy server; by default wire-compatible with openpi's ``WebsocketClientPolicy``.
 
-Message schema (every binary frame is msgpack with NumPy arrays as in :mod:`.msgpack_numpy`):
+The server runs one :class:`~.protocols.Protocol` (``--protocol``, :mod:`.protocols`) over one
+served policy. The default, openpi's, has this message schema (every binary frame is msgpack
+with NumPy arrays as in :mod:`.msgpack_numpy`):
 
 1. On connection the server sends one binary frame, the **metadata** map::
 
@@ -20,7 +22,9 @@ Message schema (every binary frame is msgpack with NumPy arrays as in :mod:`.msg
    and receives one binary frame, the **action chunk**::
 
        {"actions": float32 (C, A)    # unnormalised by the checkpoint's postprocessor
-        "server_timing": {"infer_ms": float}}
+        "server_timing": {"infer_ms": float,     # validation, processors and inference
+                          "model_ms": float,     # the policy's inference alone
+                          "request_ms": float}}  # the whole request, decoding included
 
    A client executes the first ``n_action_steps`` rows (what ``select_action`` would).
 
@@ -33,7 +37,9 @@ Message schema (every binary frame is msgpack with NumPy arrays as in :mod:`.msg
    ``"<ExceptionType>: <message>"``) and the connection stays open for the next request.
    openpi's client raises ``RuntimeError`` on a text frame, as it does for its own server.
 
-5. **Health**: ``GET /healthz`` over plain HTTP answers ``200 OK`` with body ``OK``.
+5. **Health**: ``GET /healthz`` over plain HTTP answers ``200 OK`` with body ``OK`` once the
+   policy is warm (``--warmup`` inferences after binding), ``503`` with ``warming up`` before;
+   connections are refused with ``503`` until then too.
 
 6. **Limits**: every frame is decoded as hostile input (:class:`~.msgpack_numpy.DecodeLimits`:
    bool/int/float dtypes only, exact shapes, bounded nesting and sizes). A frame larger than
@@ -55,9 +61,10 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from . import msgpack_numpy
 from .client import HEALTH_PATH
-from .policy import MalformedObservationError, ServedPolicy
+from .policy import ServedPolicy
+from .protocols import Protocol
+from .protocols.openpi import OpenPIProtocol
 
 logger = logging.getLogger(__name__)
 
@@ -71,8 +78,11 @@ class PolicyServer:
         host: str = "127.0.0.1",
         port: int = 8000,
         max_frame_bytes: int | None = None,
+        protocol: Protocol | None = None,
+        warmup: int = 0,
     ) -> None:
         self.policy = policy
+        self.protocol = OpenPIProtocol(policy) if protocol is None else protocol
         self.max_frame_bytes = policy.max_frame_bytes() if max_frame_bytes is None else int(max_frame_bytes)
         if self.max_frame_bytes < 1:
             raise ValueError(f"max_frame_bytes must be positive, got {self.max_frame_bytes}")
@@ -80,33 +90,21 @@ class PolicyServer:
         self.requested_port = port
         self.port: int | None = None
         self.requests = 0
-        self.errors = 0
+        self.warmup = warmup
+        self.ready = False
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
         self._stop: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
 
     # -- request handling ------------------------------------------------------------------
+    @property
+    def errors(self) -> int:
+        return self.protocol.errors
+
     def handle(self, message: bytes | str) -> bytes | str:
         """The reply frame to one request frame (runs in the inference thread)."""
         self.requests += 1
-        try:
-            if isinstance(message, str):
-                raise MalformedObservationError("expected a binary msgpack frame, got a text frame")
-            try:
-                request = msgpack_numpy.unpackb(message)
-            except msgpack_numpy.FrameDecodeError as e:
-                raise MalformedObservationError(f"the frame is not valid msgpack-numpy: {e}") from e
-            if isinstance(request, dict) and "__ctrl__" in request:
-                return msgpack_numpy.packb(self.policy.control(request))
-            return msgpack_numpy.packb(self.policy.infer(request))
-        except MalformedObservationError as e:
-            self.errors += 1
-            logger.info("malformed request: %s", e)
-            return f"MalformedObservationError: {e}"
-        except Exception as e:  # an inference failure: report it, keep serving
-            self.errors += 1
-            logger.exception("inference failed")
-            return f"{type(e).__name__}: {e}"
+        return self.protocol.handle(message)
 
     async def _handler(self, websocket: Any) -> None:
         import websockets
@@ -114,7 +112,9 @@ class PolicyServer:
         loop = asyncio.get_running_loop()
         logger.info("connection from %s", websocket.remote_address)
         try:
-            await websocket.send(msgpack_numpy.packb(self.policy.metadata))
+            greeting = self.protocol.greeting()
+            if greeting is not None:
+                await websocket.send(greeting)
             async for message in websocket:
                 reply = await loop.run_in_executor(self._executor, self.handle, message)
                 await websocket.send(reply)
@@ -122,8 +122,9 @@ class PolicyServer:
             pass
         logger.info("connection from %s closed", websocket.remote_address)
 
-    @staticmethod
-    def _health_check(connection: Any, request: Any) -> Any:
+    def _health_check(self, connection: Any, request: Any) -> Any:
+        if not self.ready:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "warming up\n")
         if request.path == HEALTH_PATH:
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         return None
@@ -145,6 +146,11 @@ class PolicyServer:
             process_request=self._health_check,
         ) as server:
             self.port = next(iter(server.sockets)).getsockname()[1]
+            if self.warmup > 0:
+                logger.info("warming up (%d inferences)", self.warmup)
+                ms = await self._loop.run_in_executor(self._executor, self.policy.warm_up, self.warmup)
+                logger.info("warm after %.0f ms", ms)
+            self.ready = True
             logger.info("serving %s on ws://%s:%d", self.policy.checkpoint, self.host, self.port)
             if on_ready is not None:
                 on_ready(self)
