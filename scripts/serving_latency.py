@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -24,6 +25,10 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+# Client, servers and the baseline share this process: OpenMP threads that spin-wait after one
+# thread's inference would slow the next thread's by about 2x on a 2-core CPU; passive waiting
+# keeps the rows comparable (a served process has one inference thread and no such contention).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def _stats(values: list[float]) -> str:
@@ -49,17 +54,16 @@ def _wire_rows(policy: Any, requests: int) -> list[tuple[str, list[float], list[
     for name, frame in frames.items():
         server = PolicyServer(policy, port=0, protocol=make_protocol(name, policy))
         server.start_in_thread()
-        ws = connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None)
-        ws.recv(timeout=60)  # the greeting
         round_trip, infer = [], []
-        for i in range(requests + 2):
-            start = time.perf_counter()
-            ws.send(frame)
-            reply = msgpack_numpy.unpackb(ws.recv(timeout=120))
-            if i >= 2:
-                round_trip.append((time.perf_counter() - start) * 1000.0)
-                infer.append(reply["server_timing"]["infer_ms"])
-        ws.close()
+        with connect(f"ws://127.0.0.1:{server.port}", compression=None, max_size=None) as ws:
+            ws.recv(timeout=60)  # the greeting
+            for i in range(requests + 2):
+                start = time.perf_counter()
+                ws.send(frame)
+                reply = msgpack_numpy.unpackb(ws.recv(timeout=120))
+                if i >= 2:
+                    round_trip.append((time.perf_counter() - start) * 1000.0)
+                    infer.append(reply["server_timing"]["infer_ms"])
         server.stop()
         rows.append((f"{name}, batch 1", round_trip, infer))
     return rows
