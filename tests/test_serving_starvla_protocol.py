@@ -191,3 +191,15 @@ def test_a_request_with_more_examples_than_allowed_is_refused(fetch_reach_checkp
     assert "more than this server's 1" in reply["error"]["message"]
     one = {"type": "infer", "request_id": 10, "examples": [example(frames[0])]}
     assert msgpack_numpy.unpackb(protocol.handle(msgpack_numpy.packb(one)))["ok"] is True
+
+
+def test_camera_map_positions_order_the_image_lists():
+    from lerobot_layerroute.serving.protocols.starvla import camera_order
+
+    assert camera_order({"1": "observation.images.wrist", "0": "observation.images.top"}) == [
+        "observation.images.top",
+        "observation.images.wrist",
+    ]
+    assert camera_order({"observation/image": "observation.images.top"}) is None
+    with pytest.raises(ValueError, match=r"positions for StarVLA image lists must be 0\.\.1, got 0, 2"):
+        camera_order({"0": "a", "2": "b"})

@@ -211,6 +211,21 @@ def test_hello_and_malformed_observations(server, fetch_reach_checkpoint):
     assert server.proc.poll() is None
 
 
+def test_a_frame_over_the_limit_closes_only_its_connection(server):
+    """vla-eval's server reads frames of any size by default; ours caps them like every protocol."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    port = server.wait(0)
+    limit = int(server.output().split("frames up to")[1].split()[0])
+    with connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
+        ws.send(b"\x00" * (limit + 1))
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=60)
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1009
+    assert server.proc.poll() is None
+
+
 # -- a starvla_layerroute checkpoint through vla_eval.evaluate -----------------------------
 def test_starvla_through_vla_eval_evaluate(tmp_path, fetch_reach_dataset, tiny_qwen_vl_dir):
     import vla_eval

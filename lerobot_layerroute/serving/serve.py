@@ -144,9 +144,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         options = {}
         if args.protocol == "starvla":
+            from .protocols.starvla import camera_order
+
             options["max_examples"] = (
                 STARVLA_MAX_EXAMPLES if args.max_batch_size is None else args.max_batch_size
             )
+            order = camera_order(inputs.camera_map)  # --camera-map 0=KEY,1=KEY: image list positions
+            if order is not None:
+                options["camera_keys"] = order
         protocol = make_protocol(args.protocol, policy, **options)
         max_frame_bytes = args.max_frame_bytes
         if max_frame_bytes is None:  # one observation's budget per example a frame may carry

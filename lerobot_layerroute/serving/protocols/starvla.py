@@ -67,12 +67,29 @@ def _describe(value: Any) -> str:
     return f"{type(value).__name__} {value!r}"[:120]
 
 
+def camera_order(camera_map: Mapping[str, str]) -> list[str] | None:
+    """The checkpoint camera of each ``image`` list position from ``--camera-map 0=KEY,1=KEY``.
+
+    None when the map names no positions (then images fill the cameras in order).
+    """
+    positions = {k: v for k, v in camera_map.items() if k.isdigit()}
+    if not positions:
+        return None
+    if sorted(int(k) for k in positions) != list(range(len(positions))):
+        raise ValueError(
+            f"--camera-map positions for StarVLA image lists must be 0..{len(positions) - 1}, got "
+            f"{', '.join(sorted(positions, key=int))}"
+        )
+    return [positions[str(i)] for i in range(len(positions))]
+
+
 class StarVLAProtocol(Protocol):
     """StarVLA's request/reply envelopes over a served policy (module docstring: the schema).
 
     Args:
         camera_keys: the checkpoint camera each position of an ``image`` list fills (default:
-            the checkpoint's cameras in configuration order).
+            the checkpoint's cameras in configuration order; ``--camera-map 0=KEY,1=KEY``).
+        max_examples: the most ``examples`` one request may carry (``--max-batch-size``).
     """
 
     name = "starvla"

@@ -336,6 +336,24 @@ class LayerRouteModelServer(PredictModelServer):
         return f"{self.requests} requests ({self.errors} errors), inference batches: {batches}"
 
 
+def bound_frames(max_frame_bytes: int) -> None:
+    """Make vla-eval's WebSocket server refuse frames over ``max_frame_bytes`` (code 1009).
+
+    vla-eval 0.8.0's ``serve_async`` opens ``websockets``' server with ``max_size=None`` and
+    offers no option; its module-level ``ws_serve`` is wrapped to pass our limit instead.
+    """
+    from vla_eval.model_servers import serve as serve_module
+
+    original = getattr(serve_module.ws_serve, "__wrapped__", serve_module.ws_serve)
+
+    def ws_serve(*args: Any, **kwargs: Any) -> Any:
+        kwargs["max_size"] = max_frame_bytes
+        return original(*args, **kwargs)
+
+    ws_serve.__wrapped__ = original
+    serve_module.ws_serve = ws_serve
+
+
 async def _serve(
     model_server: LayerRouteModelServer, host: str, port: int, on_ready: Any, stop_on_signals: bool
 ) -> None:
@@ -364,6 +382,8 @@ def serve_vla_eval(policy: ServedPolicy, args: Any) -> int:
     except ValueError as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
+    max_frame_bytes = getattr(args, "max_frame_bytes", None) or policy.max_frame_bytes()
+    bound_frames(int(max_frame_bytes))
     warmup = int(getattr(args, "warmup", 0) or 0)
     if warmup > 0 and hasattr(policy, "warm_up"):
         logger.info("warmed up in %.0f ms", policy.warm_up(warmup))
@@ -375,6 +395,7 @@ def serve_vla_eval(policy: ServedPolicy, args: Any) -> int:
             f"per inference, batches up to {max_batch_size}",
             flush=True,
         )
+        print(f"[serve] frames up to {max_frame_bytes} bytes", flush=True)
         print(f"[serve] listening on ws://{host}:{bound}", flush=True)
 
     failed: BaseException | None = None
