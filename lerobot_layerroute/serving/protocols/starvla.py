@@ -28,7 +28,7 @@ request frame answered by one reply frame.
        {"status": "ok", "ok": True, "type": "inference_result", "request_id": <same>,
         "data": {"actions": float32 (B, C, A),              # unnormalised
                  "normalized_actions": float32 (B, C, A)},
-        "server_timing": {"infer_ms": float}}
+        "server_timing": {"infer_ms", "model_ms", "request_ms": float}}
 
 3. **Ping** ``{"type": "ping"}`` is answered ``{"status": "ok", "ok": True, "type": "ping",
    "request_id": ..., "data": {"pong": True}}`` (StarVLA's server answers with type ``ping``);
@@ -44,6 +44,7 @@ request frame answered by one reply frame.
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -135,6 +136,7 @@ class StarVLAProtocol(Protocol):
         return msgpack_numpy.packb(self.metadata)
 
     def handle(self, message: bytes | str) -> bytes:
+        start = time.monotonic()
         request_id: Any = None
         reply_type = "inference_result"
         try:
@@ -172,7 +174,11 @@ class StarVLAProtocol(Protocol):
                 request_id,
                 data={"actions": result.actions, "normalized_actions": result.normalized_actions},
             )
-            envelope["server_timing"] = {"infer_ms": result.infer_ms}
+            envelope["server_timing"] = {
+                "infer_ms": result.infer_ms,
+                "model_ms": result.model_ms,
+                "request_ms": (time.monotonic() - start) * 1000.0,
+            }
             return msgpack_numpy.packb(envelope)
         except MalformedObservationError as e:
             self.errors += 1
