@@ -35,8 +35,9 @@ rows per session, by default the checkpoint's ``n_action_steps`` (what LeRobot's
 ``EPISODE_START`` drops what is left. With ``--seed`` every observation gets the noise of a
 request of one, so actions do not depend on how sessions were batched.
 
-vla-eval's server reads frames of any size (``--max-frame-bytes`` does not apply) and binds
-``--port 0`` to a free port, reported in the ``listening on`` line.
+vla-eval's server would read frames of any size; :func:`bound_frames` gives it the same
+``--max-frame-bytes`` limit as every protocol (a larger frame closes its connection, code 1009).
+It binds ``--port 0`` to a free port, reported in the ``listening on`` line.
 """
 
 from __future__ import annotations
