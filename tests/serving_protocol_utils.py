@@ -51,7 +51,13 @@ def fetch_reach_frames(count: int) -> list[Frame]:
     return frames
 
 
-def save_starvla_checkpoint(out_dir: Path, fetch_reach_dataset, tiny_qwen_vl_dir: Path) -> Path:
+def save_starvla_checkpoint(
+    out_dir: Path,
+    fetch_reach_dataset,
+    tiny_qwen_vl_dir: Path,
+    chunk_size: int = STARVLA_CHUNK,
+    n_action_steps: int = STARVLA_STEPS,
+) -> Path:
     """An untrained tiny ``starvla_layerroute`` for the FetchReach dataset."""
     return save_initial_checkpoint(
         out_dir,
@@ -59,8 +65,8 @@ def save_starvla_checkpoint(out_dir: Path, fetch_reach_dataset, tiny_qwen_vl_dir
         repo_id=fetch_reach_dataset.repo_id,
         tokenizer_dir=tiny_qwen_vl_dir,
         policy_type="starvla_layerroute",
-        chunk_size=STARVLA_CHUNK,
-        n_action_steps=STARVLA_STEPS,
+        chunk_size=chunk_size,
+        n_action_steps=n_action_steps,
     )
 
 

@@ -12,10 +12,10 @@ import re
 import numpy as np
 import pytest
 import torch
+from serving_protocol_utils import save_starvla_checkpoint
 from serving_utils import ServerProcess
 
 from lerobot_layerroute.serving import PolicyClient, PolicyServerError, health, msgpack_numpy
-from lerobot_layerroute.testing import save_initial_checkpoint
 
 TASK = "FetchReach-v4"
 CAMERA = "observation.images.external_camera_0"
@@ -152,14 +152,8 @@ def test_serves_a_starvla_checkpoint_in_process(
     """The other policy type, through an in-thread server and the client."""
     from lerobot_layerroute.serving import MalformedObservationError, PolicyServer, ServedPolicy
 
-    path = save_initial_checkpoint(
-        tmp_path / "starvla",
-        dataset_root=fetch_reach_dataset.root,
-        repo_id=fetch_reach_dataset.repo_id,
-        tokenizer_dir=tiny_qwen_vl_dir,
-        policy_type="starvla_layerroute",
-        chunk_size=4,
-        n_action_steps=4,
+    path = save_starvla_checkpoint(
+        tmp_path / "starvla", fetch_reach_dataset, tiny_qwen_vl_dir, chunk_size=4, n_action_steps=4
     )
     served = ServedPolicy(path, seed=0)
     assert served.infer(observations[0])["actions"].shape == (4, 4)

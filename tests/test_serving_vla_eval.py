@@ -229,18 +229,12 @@ def test_a_frame_over_the_limit_closes_only_its_connection(server):
 # -- a starvla_layerroute checkpoint through vla_eval.evaluate -----------------------------
 def test_starvla_through_vla_eval_evaluate(tmp_path, fetch_reach_dataset, tiny_qwen_vl_dir):
     import vla_eval
+    from serving_protocol_utils import save_starvla_checkpoint
 
     from lerobot_layerroute.serving import ServedPolicy
-    from lerobot_layerroute.testing import save_initial_checkpoint
 
-    path = save_initial_checkpoint(
-        tmp_path / "starvla",
-        dataset_root=fetch_reach_dataset.root,
-        repo_id=fetch_reach_dataset.repo_id,
-        tokenizer_dir=tiny_qwen_vl_dir,
-        policy_type="starvla_layerroute",
-        chunk_size=4,
-        n_action_steps=3,
+    path = save_starvla_checkpoint(
+        tmp_path / "starvla", fetch_reach_dataset, tiny_qwen_vl_dir, chunk_size=4, n_action_steps=3
     )
     policy = ServedPolicy(path, seed=0)
     model_server = LayerRouteModelServer(policy)

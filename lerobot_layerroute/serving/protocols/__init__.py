@@ -15,7 +15,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..policy import ServedPolicy
+from .. import msgpack_numpy
+from ..policy import MalformedObservationError, ServedPolicy
 
 
 class Protocol:
@@ -33,6 +34,16 @@ class Protocol:
     def handle(self, message: bytes | str) -> bytes | str:
         """The reply frame to one request frame; must not raise."""
         raise NotImplementedError
+
+    @staticmethod
+    def decode(message: bytes | str) -> Any:
+        """One binary msgpack-numpy request frame, decoded as hostile input."""
+        if isinstance(message, str):
+            raise MalformedObservationError("expected a binary msgpack frame, got a text frame")
+        try:
+            return msgpack_numpy.unpackb(message)
+        except msgpack_numpy.FrameDecodeError as e:
+            raise MalformedObservationError(f"the frame is not valid msgpack-numpy: {e}") from e
 
 
 def protocol_names() -> list[str]:

@@ -30,12 +30,7 @@ class OpenPIProtocol(Protocol):
     def handle(self, message: bytes | str) -> bytes | str:
         start = time.monotonic()
         try:
-            if isinstance(message, str):
-                raise MalformedObservationError("expected a binary msgpack frame, got a text frame")
-            try:
-                request = msgpack_numpy.unpackb(message)
-            except msgpack_numpy.FrameDecodeError as e:
-                raise MalformedObservationError(f"the frame is not valid msgpack-numpy: {e}") from e
+            request = self.decode(message)
             if isinstance(request, dict) and "__ctrl__" in request:
                 return msgpack_numpy.packb(self.policy.control(request))
             reply = self.policy.infer(request)

@@ -140,12 +140,7 @@ class StarVLAProtocol(Protocol):
         request_id: Any = None
         reply_type = "inference_result"
         try:
-            if isinstance(message, str):
-                raise MalformedObservationError("expected a binary msgpack frame, got a text frame")
-            try:
-                request = msgpack_numpy.unpackb(message)
-            except msgpack_numpy.FrameDecodeError as e:
-                raise MalformedObservationError(f"the frame is not valid msgpack-numpy: {e}") from e
+            request = self.decode(message)
             if not isinstance(request, Mapping):
                 raise MalformedObservationError(
                     f"a request must be a map with 'type' and 'examples', got {_describe(request)}"
