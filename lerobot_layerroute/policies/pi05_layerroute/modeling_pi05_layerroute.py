@@ -120,6 +120,17 @@ def build_paligemma_with_expert(
     return model
 
 
+class _DropMessages(logging.Filter):
+    """Drops log records whose message starts with ``prefix``."""
+
+    def __init__(self, prefix: str) -> None:
+        super().__init__()
+        self.prefix = prefix
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith(self.prefix)
+
+
 class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
     """``PI05Pytorch`` whose layer loops carry the LayerRoute interface."""
 
@@ -362,7 +373,7 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
             policy,
             pretrained_name_or_path,
             routing_prefix=ROUTING_PREFIX,
-            fix_keys=lambda sd: policy._fix_pytorch_state_dict_keys(sd, policy.config),
+            fix_keys=policy._fix_keys_quietly,
             local_files_only=local_only,
             **hub_kwargs,
         )
@@ -376,6 +387,17 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
         policy.to(config.device)
         policy.eval()
         return policy
+
+    def _fix_keys_quietly(self, state_dict: dict[str, Tensor]) -> dict[str, Tensor]:
+        """LeRobot's pi0.5 key fixes, without its per-key "Vision embedding key might need handling"
+        warning: those keys load unchanged and ``load_routed_state_dict`` checks every shape."""
+        root = logging.getLogger()
+        quiet = _DropMessages("Vision embedding key might need handling")
+        root.addFilter(quiet)
+        try:
+            return self._fix_pytorch_state_dict_keys(state_dict, self.config)
+        finally:
+            root.removeFilter(quiet)
 
     def get_optim_params(self) -> list[dict[str, Any]]:
         """Two parameter groups (App. Table 8): base, and adapter + routing."""
