@@ -83,19 +83,20 @@ def resize_image(image: torch.Tensor, height: int, width: int, mode: str = "pad"
     raise ValueError(f"resize must be one of {', '.join(RESIZE_MODES)}, got {mode!r}")
 
 
+def describe(value: Any) -> str:
+    """A short description of a received value, for error messages."""
+    if isinstance(value, np.ndarray):
+        return f"array of shape {tuple(value.shape)} and dtype {value.dtype}"
+    return f"{type(value).__name__} {value!r}"[:120]
+
+
 def image_to_chw_float(key: str, value: Any, shape: tuple[int, ...], error: type[Exception]) -> torch.Tensor:
     """A frame (HWC or CHW, uint8 or float in [0, 1], any size) as a ``(C, h, w)`` float32 tensor."""
     channels, height, width = shape
-
-    def _describe(v: Any) -> str:
-        if isinstance(v, np.ndarray):
-            return f"array of shape {tuple(v.shape)} and dtype {v.dtype}"
-        return f"{type(v).__name__} {v!r}"[:120]
-
     expected = f"an image array (H, W, {channels}) or ({channels}, H, W), uint8 or float in [0, 1]"
     if not isinstance(value, np.ndarray) or value.ndim != 3:
         raise error(
-            f"{key} must be {expected} (the checkpoint's size is {height}x{width}), got {_describe(value)}"
+            f"{key} must be {expected} (the checkpoint's size is {height}x{width}), got {describe(value)}"
         )
     if value.shape == (channels, height, width):
         chw = value

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .inputs import InputOptions, image_to_chw_float, rename_keys, resize_image, sender_names
+from .inputs import InputOptions, describe, image_to_chw_float, rename_keys, resize_image, sender_names
 from .profiles import Profile, ProfileContext
 
 #: Inference precisions of ``--dtype``.
@@ -39,15 +39,18 @@ class MalformedObservationError(ValueError):
     """The request is not an observation this checkpoint can act on (the server keeps serving)."""
 
 
-def _describe(value: Any) -> str:
-    if isinstance(value, np.ndarray):
-        return f"array of shape {tuple(value.shape)} and dtype {value.dtype}"
-    return f"{type(value).__name__} {value!r}"[:120]
-
-
 def _synchronize(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
+
+
+def _stack(batches: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One LeRobot batch from validated batches of one."""
+    stacked: dict[str, Any] = {"task": [task for b in batches for task in b["task"]]}
+    for key in batches[0]:
+        if key != "task":
+            stacked[key] = torch.cat([b[key] for b in batches], dim=0)
+    return stacked
 
 
 def _key_list(mapping: Mapping[Any, Any], limit: int = 20) -> str:
@@ -222,7 +225,7 @@ class ServedPolicy:
         """LeRobot batch of one from an observation message, or :class:`MalformedObservationError`."""
         if not isinstance(observation, Mapping):
             raise MalformedObservationError(
-                f"an observation must be a map of feature name -> value, got {_describe(observation)}"
+                f"an observation must be a map of feature name -> value, got {describe(observation)}"
             )
         if self.profile is not None:
             observation = self.profile.transform_observation(observation, self._profile_context)
@@ -239,7 +242,7 @@ class ServedPolicy:
             )
         task = observation[task_key]
         if not isinstance(task, str):
-            raise MalformedObservationError(f"{task_key} must be a string, got {_describe(task)}")
+            raise MalformedObservationError(f"{task_key} must be a string, got {describe(task)}")
         batch: dict[str, Any] = {"task": [task]}
         for key, shape in self.image_features.items():
             batch[key] = self._image(key, observation[key], shape)
@@ -267,7 +270,7 @@ class ServedPolicy:
                 raise MalformedObservationError(f"{key} is not a numeric array ({e})") from None
         if not isinstance(value, np.ndarray) or value.dtype.kind not in "fiu":
             raise MalformedObservationError(
-                f"{key} must be a numeric array of shape {shape}, got {_describe(value)}"
+                f"{key} must be a numeric array of shape {shape}, got {describe(value)}"
             )
         if tuple(value.shape) != shape:
             raise MalformedObservationError(f"{key} must have shape {shape}, got {tuple(value.shape)}")
@@ -283,13 +286,9 @@ class ServedPolicy:
             self.profile.reset()
 
     @torch.no_grad()
-    def predict_batch(self, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        """``(actions, normalized_actions)``, each ``(B, chunk_size, action_dim)`` float32, for a
-        validated batch: the postprocessor's output and the policy's own (normalised) output."""
-        return self._predict(batch)[:2]
-
     def _predict(self, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:
-        """(actions, normalized_actions, model milliseconds) of a validated batch."""
+        """(actions, normalized_actions, model milliseconds) of a validated batch: the
+        postprocessor's output and the policy's own (normalised) output, ``(B, C, A)`` float32."""
         if self.seed is not None:
             torch.manual_seed(self.seed)
         processed = self.preprocessor(batch)
@@ -329,10 +328,6 @@ class ServedPolicy:
         self.reset()
         return (time.monotonic() - start) * 1000.0
 
-    def predict_chunk(self, batch: dict[str, Any]) -> np.ndarray:
-        """``(chunk_size, action_dim)`` unnormalised actions for a validated batch of one."""
-        return self.predict_batch(batch)[0][0]
-
     def infer_many(self, observations: Sequence[Any]) -> BatchResult:
         """Validate every observation (checkpoint feature names), then one batched inference.
 
@@ -340,15 +335,18 @@ class ServedPolicy:
         once per observation), so answers never depend on how requests were batched; without
         it the batch runs in one forward.
         """
-        if not observations:
-            raise MalformedObservationError("a batch needs at least one observation")
         start = time.monotonic()
-        batches = [self.validate(observation) for observation in observations]
-        batch: dict[str, Any] = {"task": [task for b in batches for task in b["task"]]}
-        for key in batches[0]:
-            if key != "task":
-                batch[key] = torch.cat([b[key] for b in batches], dim=0)
-        outputs = [self._predict(batch)] if self.seed is None else [self._predict(b) for b in batches]
+        return self.infer_validated([self.validate(observation) for observation in observations], start)
+
+    def infer_validated(self, batches: Sequence[dict[str, Any]], start: float | None = None) -> BatchResult:
+        """:meth:`infer_many` on observations already :meth:`validate`-d (batches of one);
+        ``start`` (``time.monotonic()``) is when their handling began, for ``infer_ms``."""
+        if not batches:
+            raise MalformedObservationError("a batch needs at least one observation")
+        start = time.monotonic() if start is None else start
+        outputs = (
+            [self._predict(b) for b in batches] if self.seed is not None else [self._predict(_stack(batches))]
+        )
         actions = np.concatenate([a for a, _, _ in outputs])
         normalized = np.concatenate([n for _, n, _ in outputs])
         model_ms = sum(ms for _, _, ms in outputs)

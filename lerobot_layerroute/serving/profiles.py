@@ -60,6 +60,7 @@ from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
+from lerobot.utils.rotation import Rotation
 
 STATE_FEATURE = "observation.state"
 
@@ -78,35 +79,16 @@ def quat_xyzw_to_axis_angle(quat: Sequence[float]) -> np.ndarray:
 def quat_wxyz_to_axis_angle(quat: Sequence[float]) -> np.ndarray:
     """Unit quaternion (w, x, y, z) -> rotation vector with angle in [0, pi] (shortest rotation)."""
     w, x, y, z = (float(v) for v in quat)
-    norm = math.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / norm, x / norm, y / norm, z / norm
-    if w < 0.0:  # q and -q are the same rotation; take the one with angle <= pi
-        w, x, y, z = -w, -x, -y, -z
-    sin_half = math.sqrt(x * x + y * y + z * z)
-    if sin_half < 1e-12:
-        return np.zeros(3)
-    angle = 2.0 * math.atan2(sin_half, w)
-    return np.array([x, y, z]) / sin_half * angle
+    return Rotation.from_quat(np.array([x, y, z, w])).as_rotvec()
 
 
 def euler_to_axis_angle(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """``transforms3d.euler.euler2axangle(roll, pitch, yaw)`` (axes ``sxyz``) as ``axis * angle``.
 
-    Static x-y-z: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, i.e. ``q = q_z * q_y * q_x``.
+    Static x-y-z: ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``.
     """
-
-    def axis_quat(angle: float, axis: int) -> np.ndarray:
-        q = np.zeros(4)
-        q[0] = math.cos(angle / 2.0)
-        q[1 + axis] = math.sin(angle / 2.0)
-        return q
-
-    def mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        w1, v1, w2, v2 = a[0], a[1:], b[0], b[1:]
-        return np.concatenate([[w1 * w2 - v1 @ v2], w1 * v2 + w2 * v1 + np.cross(v1, v2)])
-
-    q = mul(axis_quat(yaw, 2), mul(axis_quat(pitch, 1), axis_quat(roll, 0)))
-    return quat_wxyz_to_axis_angle(q)
+    about = [Rotation.from_rotvec(angle * np.eye(3)[axis]) for axis, angle in enumerate((roll, pitch, yaw))]
+    return (about[2] * about[1] * about[0]).as_rotvec()
 
 
 # -- grippers ------------------------------------------------------------------------------

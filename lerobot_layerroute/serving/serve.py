@@ -25,6 +25,11 @@ STARVLA_MAX_EXAMPLES = 16
 
 
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    from .inputs import RESIZE_MODES
+    from .policy import DTYPES
+    from .profiles import profile_names
+    from .protocols import protocol_names
+
     parser = argparse.ArgumentParser(
         prog="lerobot-layerroute-serve",
         description="Serve a LeRobot policy checkpoint (pi05_layerroute, starvla_layerroute, ...) "
@@ -36,7 +41,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     parser.add_argument(
         "--dtype",
-        choices=("float32", "bfloat16"),
+        choices=DTYPES,
         default="float32",
         help="inference precision (bfloat16: the policy's own mode where it has one, else autocast)",
     )
@@ -53,7 +58,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--protocol",
-        choices=("openpi", "starvla", "vla-eval"),
+        choices=protocol_names(),
         default="openpi",
         help="wire protocol: openpi's WebsocketClientPolicy (default), StarVLA's policy server, vla-eval",
     )
@@ -79,7 +84,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--resize",
-        choices=("pad", "plain"),
+        choices=RESIZE_MODES,
         default="pad",
         help="frames of another size: resize-with-pad as openpi/pi0.5 (default) or a plain stretch",
     )
@@ -94,7 +99,7 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--profile",
-        choices=("libero", "simplerenv-widowx", "simplerenv-google"),
+        choices=profile_names(),
         default=None,
         help="a benchmark's observation/action conventions (lerobot_layerroute.serving.profiles)",
     )

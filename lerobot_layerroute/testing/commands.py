@@ -128,22 +128,6 @@ def lerobot_eval_command(
     return cmd
 
 
-class _NoiseFilter:
-    """Drops torchcodec's multi-screen 'cannot load libtorchcodec' traceback (no FFmpeg here)."""
-
-    def __init__(self) -> None:
-        self.skipping = False
-
-    def keep(self, line: str) -> bool:
-        if "Could not load libtorchcodec" in line:
-            self.skipping = True
-        if self.skipping:
-            if "[end of libtorchcodec loading traceback]" in line:
-                self.skipping = False
-            return False
-        return True
-
-
 def run_streaming(
     cmd: Sequence[str],
     *,
@@ -154,11 +138,10 @@ def run_streaming(
 ) -> tuple[int, str]:
     """Run ``cmd``, echo its merged stdout/stderr line by line, return (returncode, output).
 
-    The full, unfiltered output is also written to ``log_path`` when given. On timeout the
+    The output is also written to ``log_path`` when given. On timeout the
     process is killed and :class:`subprocess.TimeoutExpired` is raised with the output so far.
     """
     lines: list[str] = []
-    noise = _NoiseFilter()
     timed_out = threading.Event()
     log = open(log_path, "w") if log_path is not None else None  # noqa: SIM115
     try:
@@ -186,7 +169,7 @@ def run_streaming(
                     lines.append(line)
                     if log is not None:
                         log.write(line)
-                    if echo and noise.keep(line):
+                    if echo:
                         sys.stdout.write(line)
                         sys.stdout.flush()
                 returncode = proc.wait()

@@ -233,7 +233,6 @@ class Trainer:
         self._write_runtime_record()
         if acc.is_main_process:
             self._open_run_log()
-        if acc.is_main_process:
             logger.info(
                 "strategy %s: %d process(es) x batch %d x accumulation %d = global batch %d, precision %s; %s",
                 self.plan.strategy,

@@ -26,6 +26,7 @@ class Protocol:
 
     def __init__(self, policy: ServedPolicy) -> None:
         self.policy = policy
+        self.errors = 0  # requests answered with an error
 
     def greeting(self) -> bytes | str | None:
         """The frame sent on connection, or None."""

@@ -20,10 +20,6 @@ class OpenPIProtocol(Protocol):
 
     name = "openpi"
 
-    def __init__(self, policy) -> None:
-        super().__init__(policy)
-        self.errors = 0
-
     def greeting(self) -> bytes:
         return msgpack_numpy.packb(self.policy.metadata)
 

@@ -51,6 +51,7 @@ from typing import Any
 import numpy as np
 
 from .. import msgpack_numpy
+from ..inputs import describe
 from ..policy import MalformedObservationError
 from . import Protocol
 
@@ -60,12 +61,6 @@ STATE_KEY = "observation.state"
 #: Arguments StarVLA's evaluators pass to their framework's ``predict_action``; ignored here.
 FRAMEWORK_ARGUMENTS = ("unnorm_key", "do_sample", "use_ddim", "num_ddim_steps", "cfg_scale")
 _INFER_TYPES = ("infer", "predict_action")
-
-
-def _describe(value: Any) -> str:
-    if isinstance(value, np.ndarray):
-        return f"array of shape {tuple(value.shape)} and dtype {value.dtype}"
-    return f"{type(value).__name__} {value!r}"[:120]
 
 
 def camera_order(camera_map: Mapping[str, str]) -> list[str] | None:
@@ -107,7 +102,6 @@ class StarVLAProtocol(Protocol):
                 f"camera keys {', '.join(unknown)} are not cameras of the checkpoint "
                 f"({', '.join(policy.image_features) or 'none'})"
             )
-        self.errors = 0
 
     # -- frames ----------------------------------------------------------------------------
     @property
@@ -143,7 +137,7 @@ class StarVLAProtocol(Protocol):
             request = self.decode(message)
             if not isinstance(request, Mapping):
                 raise MalformedObservationError(
-                    f"a request must be a map with 'type' and 'examples', got {_describe(request)}"
+                    f"a request must be a map with 'type' and 'examples', got {describe(request)}"
                 )
             request_id = request.get("request_id", "default")
             if not isinstance(request_id, str | int) or isinstance(request_id, bool):
@@ -162,7 +156,7 @@ class StarVLAProtocol(Protocol):
                 )
             payload = request.get("payload", request)
             if not isinstance(payload, Mapping):
-                raise MalformedObservationError(f"payload must be a map, got {_describe(payload)}")
+                raise MalformedObservationError(f"payload must be a map, got {describe(payload)}")
             result = self.policy.infer_many(self.observations(payload.get("examples")))
             envelope = self._envelope(
                 "inference_result",
@@ -190,7 +184,7 @@ class StarVLAProtocol(Protocol):
         if not isinstance(examples, list) or not examples:
             raise MalformedObservationError(
                 f"'examples' must be a non-empty list of {{'image', 'lang', 'state'}} maps, "
-                f"got {_describe(examples)}"
+                f"got {describe(examples)}"
             )
         if len(examples) > self.max_examples:
             raise MalformedObservationError(
@@ -202,7 +196,7 @@ class StarVLAProtocol(Protocol):
     def observation(self, index: int, example: Any) -> dict[str, Any]:
         where = f"examples[{index}]"
         if not isinstance(example, Mapping):
-            raise MalformedObservationError(f"{where} must be a map, got {_describe(example)}")
+            raise MalformedObservationError(f"{where} must be a map, got {describe(example)}")
         images = example.get("image")
         if isinstance(images, np.ndarray) and images.ndim == 3:  # one view, not in a list
             images = [images]
@@ -212,7 +206,7 @@ class StarVLAProtocol(Protocol):
         if not isinstance(images, list | tuple):
             raise MalformedObservationError(
                 f"{where}.image must be a list of (H, W, 3) uint8 images for the cameras "
-                f"[{expected}], got {_describe(images)}"
+                f"[{expected}], got {describe(images)}"
             )
         if len(images) != len(self.camera_keys):
             raise MalformedObservationError(
@@ -222,7 +216,7 @@ class StarVLAProtocol(Protocol):
         lang = example.get("lang")
         if not isinstance(lang, str):
             raise MalformedObservationError(
-                f"{where}.lang must be the instruction string, got {_describe(lang)}"
+                f"{where}.lang must be the instruction string, got {describe(lang)}"
             )
         observation: dict[str, Any] = dict(zip(self.camera_keys, images, strict=True))
         observation["task"] = lang

@@ -231,6 +231,9 @@ class LayerRouteModelServer(PredictModelServer):
         self.batch_sizes: collections.Counter[int] = collections.Counter()
         #: ``(batch size, infer_ms)`` of the latest inferences (``BatchResult.infer_ms``).
         self.timings: collections.deque[tuple[int, float]] = collections.deque(maxlen=10_000)
+        #: session id -> (observation, its validated batch): each observation is validated once,
+        #: when it arrives (a session waits for its action, so it has one in flight at most).
+        self._validated: dict[str, tuple[Any, dict[str, Any]]] = {}
         self._stats_lock = threading.Lock()
         self._policy_lock = threading.Lock()  # inference and resets, from vla-eval's worker threads
         self._logged_sources = False
@@ -298,7 +301,7 @@ class LayerRouteModelServer(PredictModelServer):
         try:
             mapped, sources = self._map(obs)
             try:
-                self.policy.validate(mapped)
+                validated = self.policy.validate(mapped)
             except ObservationMappingError:
                 raise
             except MalformedObservationError as e:
@@ -310,6 +313,8 @@ class LayerRouteModelServer(PredictModelServer):
                 self.errors += 1
             logger.info("malformed vla-eval observation (session %s): %s", ctx.session_id[:8], e)
             raise
+        with self._stats_lock:
+            self._validated[ctx.session_id] = (obs, validated)
         await super().on_observation(obs, ctx)
 
     async def on_episode_start(self, config: dict[str, Any], ctx: Any) -> None:
@@ -317,20 +322,38 @@ class LayerRouteModelServer(PredictModelServer):
         await anyio.to_thread.run_sync(self._reset_policy)
         await super().on_episode_start(config, ctx)
 
+    async def on_episode_end(self, result: dict[str, Any], ctx: Any) -> None:
+        """Forget the session's last validated observation (it may have been served from the buffer)."""
+        with self._stats_lock:
+            self._validated.pop(ctx.session_id, None)
+        await super().on_episode_end(result, ctx)
+
     def _reset_policy(self) -> None:
         with self._policy_lock:
             self.policy.reset()
 
     def predict_batch(self, obs_batch: list[dict[str, Any]], ctx_batch: list[Any]) -> list[dict[str, Any]]:
-        """One ``infer_many`` over the batch: each observation's ``{"actions": (chunk_size, A)}``."""
-        mapped = [self.map_observation(obs) for obs in obs_batch]
+        """One batched inference: each observation's ``{"actions": (chunk_size, A)}``.
+
+        Observations that :meth:`on_observation` validated are not validated again.
+        """
+        start = time.monotonic()
+        batches = [self._validated_batch(obs, ctx) for obs, ctx in zip(obs_batch, ctx_batch, strict=True)]
         with self._policy_lock:
-            result = self.policy.infer_many(mapped)
+            result = self.policy.infer_validated(batches, start)
         with self._stats_lock:
             self.batch_sizes[len(obs_batch)] += 1
             self.timings.append((len(obs_batch), result.infer_ms))
         logger.debug("batch of %d in %.1f ms", len(obs_batch), result.infer_ms)
         return [{"actions": actions} for actions in result.actions]
+
+    def _validated_batch(self, obs: dict[str, Any], ctx: Any) -> dict[str, Any]:
+        session = getattr(ctx, "session_id", None)
+        with self._stats_lock:
+            stored = self._validated.pop(session, None) if session is not None else None
+        if stored is not None and stored[0] is obs:
+            return stored[1]
+        return self.policy.validate(self.map_observation(obs))
 
     def summary(self) -> str:
         batches = ", ".join(f"{n} of {size}" for size, n in sorted(self.batch_sizes.items())) or "none"
