@@ -25,7 +25,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
 	# DeepSpeed builds without CUDA ops; its CPU accelerator runs ZeRO on gloo ranks.
-	DS_BUILD_OPS=0 $(BIN)/python -m pip install -e ".[dev,sim,vla-eval]"
+	DS_BUILD_OPS=0 $(BIN)/python -m pip install -e ".[dev,sim,vla-eval,libero,metaworld]"
 	touch $(STAMP)
 
 openpi-venv: $(OPENPI_STAMP)
@@ -54,6 +54,13 @@ test-all: lint $(OPENPI_STAMP)
 
 demo: venv
 	$(BIN)/lerobot-layerroute-demo
+
+# Table 6 (components) for pi05_layerroute (tiny) on FetchReach/Push/PickAndPlace, seeds 7 and 42,
+# offline on a CPU: ~45-50 min on 2 idle cores (README "Ablations"). Not part of `make test`;
+# started again it continues where it stopped.
+.PHONY: study
+study: venv
+	$(BIN)/python -m lerobot_layerroute.ablate --preset=fetch_tiny --table=components --output_dir=outputs/study
 
 clean:
 	rm -rf $(VENV) $(OPENPI_VENV) outputs .pytest_cache .ruff_cache .torch_extensions

@@ -384,6 +384,10 @@ def report(
         print(f"[demo]   {name:>9}: {results[name]['pc_success']:5.1f}%   (eval info: {info})")
     print(f"[demo] routing heatmap: {heatmap}")
     print(f"[demo] summary: {run.out / 'demo_summary.json'}")
+    print(
+        "[demo] routing of the trained checkpoint (deficit, entropy and MDS against uniform routing "
+        "over each bin's available candidates, 0 / 1 / 0 untrained; fixed K=6: the paper's formula as is):"
+    )
     print(routing_summary)
     return summary
 

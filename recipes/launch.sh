@@ -37,18 +37,27 @@ layerroute_launch() {
 #   the default dataset, the policy type the recipe (pi05: DDP, StarVLA: DeepSpeed ZeRO-2)
 #   and its own flags; optimizer and schedule are the policy's preset. Every run: 8 GPUs x
 #   micro-batch 32 x accumulation 1 = global batch 256. ARGs come last, so they win.
-#   Environment: DATASET_REPO_ID, DATASET_ROOT, OUTPUT_ROOT, RECIPE, WANDB_MODE,
+#   SimplerEnv and RoboCasa-GR1 train on multi-source mixtures (recipes/mixtures/*.yaml: equal
+#   source probability, per-source normalisation); DATASET_REPO_ID replaces a mixture with one
+#   dataset, DATASET_MIXTURE with another mixture file, DATASET_ROOT is a mixture's base directory.
+#   Environment: DATASET_REPO_ID, DATASET_MIXTURE, DATASET_ROOT, OUTPUT_ROOT, RECIPE, WANDB_MODE,
 #     PRETRAINED_PATH (pi05 base weights).
 paper_run() {
   local benchmark="$1" policy="$2" seed="$3"
   shift 3
-  local steps dataset recipe
+  local steps dataset="" mixture="" recipe
   case "$benchmark" in
-    libero) steps=30000 dataset=HuggingFaceVLA/libero ;;                  # 4 suites, 1,693 trajectories
-    simplerenv) steps=40000 dataset=local/simplerenv_bridge_fractal ;;  # Bridge + RT-1/Fractal
-    robocasa_gr1) steps=100000 dataset=local/robocasa_gr1_24tasks ;;    # 24 GR1 tasks
+    libero) steps=30000 dataset=HuggingFaceVLA/libero ;;                     # 4 suites, 1,693 trajectories
+    simplerenv) steps=40000 mixture=mixtures/simplerenv_bridge_rt1.yaml ;;  # Bridge + RT-1/Fractal
+    robocasa_gr1) steps=100000 mixture=mixtures/robocasa_gr1_24.yaml ;;     # 24 GR1 tasks
     *) echo "paper_run: unknown benchmark '$benchmark' (libero, simplerenv, robocasa_gr1)" >&2; return 2 ;;
   esac
+  local -a data_args
+  if [[ -n "${DATASET_REPO_ID:-}" || ( -z "$mixture" && -z "${DATASET_MIXTURE:-}" ) ]]; then
+    data_args=("--dataset.repo_id=${DATASET_REPO_ID:-$dataset}")
+  else
+    data_args=("--dataset.mixture=${DATASET_MIXTURE:-$RECIPES_DIR/$mixture}")
+  fi
   local -a policy_args
   case "$policy" in
     pi05_layerroute)
@@ -65,7 +74,7 @@ paper_run() {
     "--policy.type=$policy" \
     "${policy_args[@]}" \
     --policy.push_to_hub=false \
-    "--dataset.repo_id=${DATASET_REPO_ID:-$dataset}" \
+    "${data_args[@]}" \
     ${DATASET_ROOT:+"--dataset.root=$DATASET_ROOT"} \
     "--steps=$steps" \
     --batch_size=32 \

@@ -144,3 +144,12 @@ def fetch_reach_checkpoint(
         tokenizer_max_length=40,
     )
     return CheckpointInfo(path, fetch_reach_dataset, chunk_size, n_action_steps)
+
+
+@pytest.fixture(scope="session")
+def mixture_datasets(tmp_path_factory: pytest.TempPathFactory):
+    """Three small LeRobot datasets of different cameras, state and action sizes and statistics,
+    with an equal-weight and a weighted mixture file (``tests/mixture_utils.py``)."""
+    from mixture_utils import make_mixture_datasets
+
+    return make_mixture_datasets(tmp_path_factory.mktemp("mixture"))

@@ -64,9 +64,22 @@ def test_pi05_inference_cache_cuts_the_adapter_flops(capsys):
 
 def test_bench_latency_tiny_runs(capsys):
     rows = _latency_rows(capsys, "pi05", iters=2)
-    assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
+    assert [r["variant"] for r in rows] == ["static", "router-only", "full", "lerobot"]
     assert all(r["inference_median_ms"] > 0 for r in rows)
     assert rows[0]["inference_ratio_to_static"] == 1.0 and rows[0]["inference_mean_ratio_to_static"] == 1.0
+    # the lerobot row: LeRobot's own PI05Policy on the same weights, and every row's ratios to it
+    native = rows[-1]
+    assert native["lerobot_compile_model"] is False and native["inference_median_ms"] > 0
+    assert native["inference_ratio_to_lerobot"] == 1.0 and native["train_ratio_to_lerobot"] == 1.0
+    for r in rows:
+        for kind, stat in (("inference", "inference_median_ms"), ("train", "train_step_median_ms")):
+            assert r[f"{kind}_ratio_to_lerobot"] == pytest.approx(r[stat] / native[stat], rel=1e-12)
+        assert r["inference_mean_ratio_to_lerobot"] == pytest.approx(
+            r["inference_mean_ms"] / native["inference_mean_ms"], rel=1e-12
+        )
+        assert r["inference_ratio_to_static"] == pytest.approx(
+            r["inference_median_ms"] / rows[0]["inference_median_ms"], rel=1e-12
+        )
 
 
 def test_bench_latency_records_its_settings(capsys):
@@ -77,6 +90,9 @@ def test_bench_latency_records_its_settings(capsys):
         torch.set_num_threads(previous)
     assert all(r["threads"] == 1 and r["compile"] is False and r["inference_cache"] for r in rows)
     assert "inductor_cpp_wrapper" not in rows[0]
+    # StarVLA-pi has no LeRobot counterpart: no lerobot row, no ratios to it
+    assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
+    assert not any(k.endswith("_to_lerobot") for r in rows for k in r)
 
 
 @pytest.mark.slow
@@ -85,3 +101,31 @@ def test_bench_latency_compiled_variants(capsys):
     assert [r["variant"] for r in rows] == ["static", "router-only", "full"]
     assert all(r["compile"] is True and r["inference_median_ms"] > 0 for r in rows)
     assert isinstance(rows[0]["inductor_cpp_wrapper"], bool)
+
+
+def test_lerobot_row_is_lerobots_pi05_on_the_static_weights():
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy, PI05Pytorch
+
+    from lerobot_layerroute.bench.latency import build_lerobot, build_variants
+
+    policies, make_batch = build_variants("pi05", "tiny", "cpu")
+    static = policies["static"].eval()
+    native = build_lerobot("pi05", static).eval()
+    assert type(native) is PI05Policy and type(native.model) is PI05Pytorch
+    assert native.config.type == "pi05" and native.config.compile_model is False
+    batch = make_batch()
+    with torch.no_grad():
+        torch.manual_seed(0)
+        ours = static.predict_action_chunk(batch)
+        torch.manual_seed(0)
+        theirs = native.predict_action_chunk(batch)
+    torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_bench_latency_compiled_lerobot_row(capsys):
+    """With --compile the lerobot row is LeRobot's own compile_model (its whole sample_actions)."""
+    rows = _latency_rows(capsys, "pi05", "--compile", warmup=2, iters=2)
+    assert [r["variant"] for r in rows] == ["static", "router-only", "full", "lerobot"]
+    assert rows[-1]["lerobot_compile_model"] is True and rows[-1]["compile_mode"] == "default"
+    assert all(r["inference_median_ms"] > 0 and r["inference_ratio_to_lerobot"] > 0 for r in rows)

@@ -95,3 +95,6 @@ def test_pi05_report_plots(tmp_path: Path) -> None:
     rep = aggregate_routing(weights, pi05_layout(PI05_STORED_LAYERS, 18))
     _check_png(plot_routing_heatmap(rep, tmp_path / "pi05.png", dpi=60), (300, 420), (200, 280))
     _check_png(plot_suite_heatmaps(rep, tmp_path / "pi05_suites.png", dpi=60), (400, 500), (200, 260))
+    # Fixed-K deficits and the JS at initialisation are drawn next to the headline values.
+    assert not rep.full_support and rep.mds_at_init > 0
+    _check_png(plot_site_diagnostics(rep, tmp_path / "pi05_sites.png", dpi=80), (400, 480), (360, 440))

@@ -13,7 +13,9 @@ from lerobot_layerroute.diagnostics import (
     BIN_NAMES,
     GROUPS,
     STARVLA_BINS,
+    BinLayout,
     aggregate_routing,
+    consecutive_bins,
     pi05_layout,
     pi05_site_slots,
     starvla_layout,
@@ -96,11 +98,77 @@ def test_pi05_aggregation_with_mixed_k_matches_hand() -> None:
     e2 = [(1 + 0.2 + 0.6) / 3, (0.8 + 0.4) / 3, 0, 0, 0, 0]
     np.testing.assert_allclose(report.suite_bin_dist["a"]["E2"], e2, atol=1e-12)
     np.testing.assert_allclose(report.bin_dist["E1"], [1, 0, 0, 0, 0, 0])
-    assert report.bin_deficit["E1"] == pytest.approx(1.0)
+    # E1 (three one-candidate sites) has no choice: the paper's fixed-K formula reads it as
+    # fully selective (deficit 1, what this test asserted before the deficit was measured
+    # against initialisation); measured against uniform routing it is 0 and left out of the means.
+    assert report.bin_deficit_k6["E1"] == pytest.approx(1.0)
+    assert report.bin_deficit["E1"] == 0.0 and report.bin_normalized_entropy["E1"] == 1.0
+    assert report.bins_with_choice == ["E2", "M1", "M2", "L1", "L2"]
     assert report.bin_deficit_on_support["E1"] == 0.0
     assert report.bin_deficit_on_support["E2"] == pytest.approx(1 - _hand_entropy(e2) / math.log(2))
+    # E2 at initialisation: site 3 -> (1), sites 4 and 5 -> (1/2, 1/2): mean (2/3, 1/3).
+    e2_init = [2 / 3, 1 / 3, 0, 0, 0, 0]
+    np.testing.assert_allclose(report.bin_dist_at_init["E2"], e2_init, atol=1e-12)
+    assert report.bin_entropy_at_init["E2"] == pytest.approx(_hand_entropy(e2_init))
+    assert report.bin_deficit["E2"] == pytest.approx(1 - _hand_entropy(e2) / _hand_entropy(e2_init))
+    assert report.bin_deficit_k6["E2"] == pytest.approx(1 - _hand_entropy(e2) / math.log(6))
+    assert report.margin("a", "normalized_entropy").values["E2"] == pytest.approx(
+        _hand_entropy(e2) / _hand_entropy(e2_init)
+    )
+    choice = report.bins_with_choice
+    assert report.mean_deficit == pytest.approx(np.mean([report.bin_deficit[b] for b in choice]))
+    assert report.mean_deficit_k6 == pytest.approx(np.mean([report.bin_deficit_k6[b] for b in BIN_NAMES]))
+    assert report.mean_normalized_entropy == pytest.approx(1 - report.mean_deficit)
+    # The early group's mean deficit only counts E2 (E1 has no choice).
+    assert report.group_mean_deficit["early"] == pytest.approx(report.bin_deficit["E2"])
+    assert report.group_mean_deficit_k6["early"] == pytest.approx(
+        (report.bin_deficit_k6["E1"] + report.bin_deficit_k6["E2"]) / 2
+    )
     for b in BIN_NAMES:
         np.testing.assert_allclose(report.bin_dist[b].sum(), 1.0)
+
+
+def _uniform_pi05_weights(stored_layers, depth, suites=("a", "b")):
+    """What zero-initialised routers give: every site uniform over its own candidates."""
+    slots = pi05_site_slots(stored_layers, depth)
+    return {u: {s: np.full((3, len(slots[s])), 1 / len(slots[s])) for s in range(depth)} for u in suites}
+
+
+@pytest.mark.parametrize("stored_layers", [PI05_STORED_LAYERS, (0, 1, 2, 3, 4, 5)], ids=["paper", "tiny"])
+def test_uniform_routing_reads_no_selectivity_on_causal_memories(stored_layers) -> None:
+    depth = 18 if stored_layers == PI05_STORED_LAYERS else 6
+    slots = pi05_site_slots(stored_layers, depth)
+    # The paper's 18 expert layers in bins of three, or the tiny preset's 6 (one site per bin).
+    layout = BinLayout(consecutive_bins(range(depth)), dict(GROUPS), slots, 6, "pi05")
+    report = aggregate_routing(_uniform_pi05_weights(stored_layers, depth), layout)
+    assert report.mean_deficit == pytest.approx(0.0, abs=1e-12)
+    assert report.mean_normalized_entropy == pytest.approx(1.0, abs=1e-12)
+    for b in BIN_NAMES:
+        assert report.bin_deficit[b] == pytest.approx(0.0, abs=1e-12)
+        np.testing.assert_allclose(report.bin_dist[b], report.bin_dist_at_init[b], atol=1e-12)
+    assert report.mds == pytest.approx(0.0, abs=1e-12)
+    assert report.pairwise_js == pytest.approx(dict.fromkeys(report.pairwise_js, 0.0), abs=1e-12)
+    assert all(v == pytest.approx(0.0, abs=1e-12) for v in report.group_mean_deficit.values())
+    # The paper's fixed-K formula and raw MDS read the causal memory instead (issue 15).
+    hand_bins = {}
+    for b, sites in layout.bins.items():
+        dist = np.zeros(6)
+        for s in sites:
+            for k in slots[s]:
+                dist[k] += 1 / len(slots[s]) / len(sites)
+        hand_bins[b] = dist
+        assert report.bin_deficit_k6[b] == pytest.approx(1 - _hand_entropy(dist) / math.log(6))
+    groups = {g: (hand_bins[a] + hand_bins[c]) / 2 for g, (a, c) in GROUPS.items()}
+    raw = [
+        _hand_js(groups[a], groups[c])
+        for a, c in (("early", "middle"), ("early", "late"), ("middle", "late"))
+    ]
+    assert report.mds_raw == pytest.approx(np.mean(raw)) and report.mds_at_init == pytest.approx(np.mean(raw))
+    if depth == 6:  # the numbers the untrained tiny checkpoint gave before (issue 15)
+        assert round(report.mean_deficit_k6, 3) == 0.555 and round(report.mds_raw, 3) == 0.270
+        assert report.bin_deficit_k6["E1"] == report.bin_deficit_k6["E2"] == 1.0
+        assert report.bins_with_choice == ["M1", "M2", "L1", "L2"]
+    assert "mean deficit 0.000" in report.summary() and "MDS +0.000" in report.summary()
 
 
 def test_slots_argument_maps_shared_candidates() -> None:
@@ -134,6 +202,12 @@ def test_aggregate_matches_independent_computation() -> None:
         assert report.bin_entropy[b] == pytest.approx(h)
         assert report.bin_normalized_entropy[b] == pytest.approx(h / math.log(6))
         assert report.bin_deficit[b] == pytest.approx(1 - h / math.log(6))
+        # StarVLA: uniform routing is uniform over V1..V6, so the deficit against
+        # initialisation is the paper's fixed-K formula.
+        np.testing.assert_allclose(report.bin_dist_at_init[b], np.full(6, 1 / 6), atol=1e-15)
+        assert report.bin_deficit_k6[b] == pytest.approx(1 - h / math.log(6))
+        assert report.bin_deficit[b] == pytest.approx(report.bin_deficit_k6[b], abs=1e-12)
+    assert report.bins_with_choice == list(BIN_NAMES) and report.full_support
     hand_group = {
         g: [(hand_bin[a][n] + hand_bin[c][n]) / 2 for n in range(6)] for g, (a, c) in GROUPS.items()
     }
@@ -151,6 +225,13 @@ def test_aggregate_matches_independent_computation() -> None:
     }
     assert report.pairwise_js == pytest.approx(js)
     assert report.mds == pytest.approx(sum(js.values()) / 3)
+    # Uniform routing has identical groups: JS/MDS at init are 0, so the change is the raw value.
+    assert report.pairwise_js_at_init == dict.fromkeys(js, 0.0) and report.mds_at_init == 0.0
+    assert report.pairwise_js_raw == report.pairwise_js and report.mds_raw == report.mds
+    assert report.mean_deficit == pytest.approx(
+        np.mean([1 - _hand_entropy(hand_bin[b]) / math.log(6) for b in BIN_NAMES])
+    )
+    assert report.mean_deficit_k6 == pytest.approx(report.mean_deficit, abs=1e-12)
     # Equal-size groups: the mean of the group means is the six-bin mean (0.126/0.205/0.253 -> 0.195).
     assert np.mean(list(report.group_mean_deficit.values())) == pytest.approx(report.mean_deficit)
     assert report.mean_normalized_entropy == pytest.approx(1 - report.mean_deficit)
@@ -207,6 +288,16 @@ def test_single_suite_and_json() -> None:
     assert full["log_base"] == "e" and len(full["bin_dist"]["E1"]) == 6
     assert full["suite_metrics"]["spatial"]["shallow_mass"]["fraction"] == "6/6"
     assert set(full["pairwise_js"]) == {"early-middle", "early-late", "middle-late"}
+    for key in (
+        "mean_deficit",
+        "mean_deficit_k6",
+        "bin_deficit_k6",
+        "bin_dist_at_init",
+        "mds_raw",
+        "mds_at_init",
+    ):
+        assert key in full and key in full["definitions"]
+    assert full["mds_at_init"] == 0.0 and full["mds"] == full["mds_raw"]
     assert "MDS" in aggregate_routing(weights, starvla_layout()).summary()
 
 
@@ -256,3 +347,4 @@ def test_training_curve() -> None:
     assert curve["steps"].tolist() == [0, 20]
     np.testing.assert_allclose(curve["normalized_entropy"][0], 1.0)
     np.testing.assert_allclose(curve["deficit"][1], [reports[20].bin_deficit[b] for b in BIN_NAMES])
+    np.testing.assert_allclose(curve["deficit_k6"][1], [reports[20].bin_deficit_k6[b] for b in BIN_NAMES])

@@ -74,6 +74,27 @@ def test_normalisation_uses_each_distributions_own_k() -> None:
     assert entropy_deficit([1.0]) == 0.0
 
 
+def test_normalisation_against_a_reference_distribution() -> None:
+    # H(p) / H(reference): the reports pass the bin under uniform routing (its initialisation).
+    ref = [2 / 3, 1 / 3, 0, 0, 0, 0]
+    p = [0.6, 0.4, 0, 0, 0, 0]
+    assert normalized_entropy(ref, ref) == pytest.approx(1.0)
+    assert entropy_deficit(ref, ref) == pytest.approx(0.0, abs=1e-12)
+    assert normalized_entropy(p, ref) == pytest.approx(_hand_entropy(p) / _hand_entropy(ref))
+    assert entropy_deficit(p, ref) == pytest.approx(1 - _hand_entropy(p) / _hand_entropy(ref))
+    # More spread than the reference: above 1 (not clipped).
+    assert normalized_entropy([0.5, 0.5, 0, 0, 0, 0], ref) > 1.0
+    # A uniform reference over all K is the paper's H / log K.
+    q = [0.1, 0.2, 0.3, 0.15, 0.15, 0.1]
+    assert normalized_entropy(q, [1 / 6] * 6) == pytest.approx(_hand_entropy(q) / math.log(6))
+    # A reference with all its mass on one entry leaves no choice: 1 (deficit 0).
+    assert normalized_entropy([1, 0, 0], [1, 0, 0]) == 1.0 and entropy_deficit([1, 0, 0], [1, 0, 0]) == 0.0
+    batch = np.array([[0.5, 0.5, 0], [1, 0, 0]])
+    np.testing.assert_allclose(normalized_entropy(batch, [[0.5, 0.5, 0], [1, 0, 0]]), [1.0, 1.0])
+    with pytest.raises(ValueError, match="reference has K=2"):
+        normalized_entropy([0.5, 0.5, 0], [0.5, 0.5])
+
+
 def test_batches_and_tensors() -> None:
     batch = np.array([[0.5, 0.5, 0, 0, 0, 0], [1 / 6] * 6, [1, 0, 0, 0, 0, 0]])
     out = entropy_deficit(batch)

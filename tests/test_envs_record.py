@@ -134,6 +134,63 @@ def test_scripted_expert_without_velocities(tmp_path: Path):
         "--max_attempts_factor=1",
     ]
     assert main([*argv, "--env.observation_height=16", "--env.observation_width=16", f"--root={root}"]) == 0
-    dataset = LeRobotDataset("local/gymnasium_robotics", root=root)
+    dataset = LeRobotDataset("local/recording", root=root)
     assert dataset.meta.total_episodes == 3  # three attempts, three successes
     assert dataset[0]["observation.state"].shape == (11,)
+
+
+def test_task_list_records_every_task_with_its_instruction_into_one_dataset(tmp_path: Path, capsys):
+    """``--env.task=A,B``: one dataset, each task's instruction, states zero-padded to the largest."""
+    root = tmp_path / "fetch2"
+    argv = [
+        "--env.task=FetchReach-v4,FetchPush-v4",
+        "--env.observation_height=16",
+        "--env.observation_width=16",
+        "--num_episodes=1",
+        f"--root={root}",
+        "--repo_id=local/fetch2",
+    ]
+    assert main(argv) == 0
+    assert "expert success rate: 100.0% (2/2)" in capsys.readouterr().out
+    dataset = LeRobotDataset("local/fetch2", root=root)
+    assert dataset.meta.total_episodes == 2
+    assert tuple(dataset.meta.features["observation.state"]["shape"]) == (31,)
+    first, last = dataset[0], dataset[len(dataset) - 1]
+    assert first["task"] == get_task("FetchReach-v4").instruction
+    assert last["task"] == get_task("FetchPush-v4").instruction
+    reach = torch.stack(
+        [dataset[i]["observation.state"] for i in range(len(dataset)) if dataset[i]["episode_index"] == 0]
+    )
+    assert torch.all(reach[:, 16:] == 0) and torch.any(reach[:, :16] != 0)  # Reach's 16 values, then zeros
+
+
+def test_padded_state_matches_the_env_it_is_evaluated_on():
+    """Evaluating one task of the list needs the recording's --env.state_pad_to; too small is refused."""
+    from lerobot_layerroute.envs import GymnasiumRoboticsEnv
+
+    env = GymnasiumRoboticsEnv(task="FetchReach-v4", state_pad_to=31)
+    assert env.features["agent_pos"].shape == (31,)
+    vec = env.create_envs(n_envs=1)["FetchReach-v4"][0]
+    try:
+        observation, _ = vec.reset(seed=0)
+        assert observation["agent_pos"].shape == (1, 31)
+    finally:
+        vec.close()
+    with pytest.raises(ValueError, match="smaller than the state"):
+        GymnasiumRoboticsEnv(task="FetchPush-v4", state_pad_to=16)
+    with pytest.raises(ValueError, match="not available for AdroitHandDoor-v1"):
+        GymnasiumRoboticsEnv(task="FetchReach-v4,AdroitHandDoor-v1")  # no camera in common
+    with pytest.raises(ValueError, match="action sizes differ"):
+        GymnasiumRoboticsEnv(task="AdroitHandDoor-v1,AdroitHandPen-v1")
+
+
+def test_auto_format_stores_large_frames_as_video():
+    from lerobot_layerroute.envs.record import VIDEO_MIN_PIXELS, choose_image_format
+
+    small = {"observation.images.cam": np.zeros((64, 64, 3), np.uint8), "observation.state": np.zeros(3)}
+    large = {"observation.image": np.zeros((480, 480, 3), np.uint8)}
+    assert 64 * 64 <= VIDEO_MIN_PIXELS < 480 * 480
+    assert choose_image_format("auto", small) == "image"
+    assert choose_image_format("auto", large) == "video"
+    assert choose_image_format("image", large) == "image"
+    assert choose_image_format("video", small) == "video"

@@ -37,7 +37,8 @@ def _project_packages(modules: set[str]) -> set[str]:
         ("lerobot_layerroute.routing", {"routing"}),
         ("lerobot_layerroute.diagnostics", {"diagnostics", "routing"}),
         ("lerobot_layerroute.training", {"training"}),
-        ("lerobot_layerroute.envs", {"envs"}),
+        # envs is a tool: it checks checkpoints with the policies' feature comparison.
+        ("lerobot_layerroute.envs", {"envs", "policies", "routing"}),
     ],
 )
 def test_package_pulls_in_only_what_it_builds_on(module, allowed):

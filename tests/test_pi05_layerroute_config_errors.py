@@ -66,7 +66,12 @@ def test_missing_state_in_the_processor_names_the_key(tiny_tokenizer_dir):
         "observation.images.wrist": torch.rand(3, 56, 56),
         "task": "pick the cube",
     }
-    with pytest.raises(KeyError, match=r"observation\.state"):
+    from lerobot_layerroute.policies.feature_check import FeatureMismatchError
+
+    # The preprocessor's first step (the feature check) names the key before anything reads it.
+    with pytest.raises(
+        FeatureMismatchError, match=r"observation\.state: the checkpoint expects \(\d+,\), the env has no"
+    ):
         pre(sample)
 
 

@@ -5,6 +5,18 @@ Each subcommand prints one JSON object per variant (static / router-only / full)
     lerobot-layerroute-bench params  --policy pi05
     lerobot-layerroute-bench flops   --policy starvla [--no-inference-cache]
     lerobot-layerroute-bench latency --policy pi05 --preset tiny [--warmup 50 --iters 100] [--compile]
+
+``memory`` prints one JSON object per training configuration (the planned per-GPU peak of
+one step: parameters, gradients, optimizer state, activations, communication buffers; full
+size, no GPU) and one per inference batch (the per-observation caches)::
+
+    lerobot-layerroute-bench memory --policy pi05 [--preset full] [--strategy ddp zero2] \
+        [--world-size 8] [--micro-batch 32] [--gradient-checkpointing on off] \
+        [--mixed-precision bf16] [--cameras 2] [--prompt-tokens 200] [--inference-batch 1 8]
+
+``latency --policy pi05`` adds a ``lerobot`` row (LeRobot's own ``PI05Policy`` on the same
+weights, with LeRobot's ``compile_model`` under ``--compile``) and ``*_ratio_to_lerobot``
+to every row.
 """
 
 from __future__ import annotations
@@ -81,6 +93,7 @@ def run_latency(args: argparse.Namespace) -> list[dict]:
         inference_cache=args.inference_cache,
         compile_step=args.compile,
         compile_mode=args.compile_mode,
+        lerobot=args.lerobot,
     )
     settings = {
         "policy": args.policy,
@@ -93,7 +106,51 @@ def run_latency(args: argparse.Namespace) -> list[dict]:
         import torch._inductor.config as inductor_config
 
         settings["inductor_cpp_wrapper"] = bool(inductor_config.cpp_wrapper)  # TORCHINDUCTOR_CPP_WRAPPER=1
+        settings["compile_mode"] = args.compile_mode
     return [{**settings, **r} for r in rows]
+
+
+def run_memory(args: argparse.Namespace):
+    """``bench memory``'s rows, one at a time (a full-size plan takes tens of seconds)."""
+    from .memory import DEVICES, GiB, plan_rows
+
+    devices = {**DEVICES, **{f"{g:g}GiB": int(g * GiB) for g in args.device_gib}}
+    return plan_rows(
+        args.policy,
+        args.preset,
+        micro_batches=args.micro_batch,
+        world_size=args.world_size,
+        strategies=args.strategy,
+        mixed_precision=args.mixed_precision,
+        checkpointing=[c == "on" for c in args.gradient_checkpointing],
+        cameras=args.cameras,
+        prompt_tokens=args.prompt_tokens,
+        inference_batches=args.inference_batch,
+        devices=devices,
+    )
+
+
+def _add_memory_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", choices=("full", "small", "tiny"), default="full")
+    p.add_argument("--strategy", nargs="+", choices=("ddp", "zero2"), default=["ddp"])
+    p.add_argument("--world-size", type=int, default=8, help="GPUs of the data-parallel group")
+    p.add_argument("--micro-batch", type=int, nargs="+", default=[32], help="per-GPU batch(es)")
+    p.add_argument("--gradient-checkpointing", nargs="+", choices=("on", "off"), default=["off"])
+    p.add_argument(
+        "--mixed-precision",
+        "--dtype",
+        choices=("bf16", "fp16", "no"),
+        default="bf16",
+        help="DDP: autocast dtype (weights float32); ZeRO-2: parameter dtype; no: float32",
+    )
+    p.add_argument("--cameras", type=int, default=None, help="default: the policy's benchmark batch")
+    p.add_argument("--prompt-tokens", type=int, default=None, help="default: the policy's benchmark batch")
+    p.add_argument(
+        "--inference-batch", type=int, nargs="*", default=[1, 8], help="inference rows (none: no rows)"
+    )
+    p.add_argument(
+        "--device-gib", type=float, nargs="*", default=[], help="more devices for the fits_* fields (GiB)"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,6 +165,11 @@ def build_parser() -> argparse.ArgumentParser:
             "at full size (meta device)",
         ),
         ("latency", "median inference / training-step time, same weights, one process"),
+        (
+            "memory",
+            "planned per-GPU peak of one training step, and the inference caches, at full size "
+            "without a GPU (fake tensors)",
+        ),
     ):
         p = sub.add_parser(name, help=help_text)
         p.add_argument("--policy", choices=policies, default="pi05", help="a LayerRoute policy type")
@@ -118,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
                 action="store_false",
                 help="recompute router keys (and pi0.5 adapter K/V) at every denoising step",
             )
+        if name == "memory":
+            _add_memory_arguments(p)
         if name == "latency":
             p.add_argument("--preset", choices=("tiny", "full"), default="tiny")
             p.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
@@ -131,6 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
             )
             p.add_argument("--compile-mode", default="default", help="torch.compile mode (with --compile)")
             p.add_argument(
+                "--no-lerobot",
+                dest="lerobot",
+                action="store_false",
+                help="leave out the 'lerobot' row (LeRobot's own policy on the same weights, pi05)",
+            )
+            p.add_argument(
                 "--threads", type=int, default=None, help="torch intra-op threads (default: torch's)"
             )
     return parser
@@ -142,6 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = run_params(args.policy)
     elif args.command == "flops":
         rows = run_flops(args.policy, args.inference_cache)
+    elif args.command == "memory":
+        rows = run_memory(args)
     else:
         if args.threads is not None:
             torch.set_num_threads(args.threads)

@@ -3,7 +3,9 @@
 A LayerRoute policy type ``<name>_layerroute`` registered with LeRobot is benchmarked as
 ``--policy <name>``; its package (the one holding ``configuration_<type>.py``) provides
 ``benchmark.py`` with ``meta_model``, ``flop_workload``, ``build_policy`` and
-``example_batch`` (see :mod:`lerobot_layerroute.policies.pi05_layerroute.benchmark`).
+``example_batch`` (see :mod:`lerobot_layerroute.policies.pi05_layerroute.benchmark`), and
+optionally ``build_lerobot_policy`` (LeRobot's own policy on a built policy's base weights:
+the latency bench's ``lerobot`` row).
 """
 
 from __future__ import annotations

@@ -12,7 +12,11 @@ converted); pi0.5 slot labels reuse :mod:`lerobot_layerroute.routing.memory`. Ty
     print(report.summary())
     plot_routing_heatmap(report, "outputs/routing_heatmap.png")
 
-Logs are natural: entropies and JS divergences are in nats.
+Logs are natural: entropies and JS divergences are in nats. The report's headline deficit,
+normalised entropy and JS/MDS are measured against uniform routing over the candidates
+available in each bin (0 / 1 / 0 for an untrained policy of either type; exactly the paper's
+``1 - H / log 6`` and MDS for StarVLA); ``*_k6`` and ``*_raw`` keep the paper's fixed-K
+formula as is (see :data:`METRIC_DEFINITIONS`).
 """
 
 from .bins import (
@@ -38,6 +42,7 @@ from .plots import (
     suite_subtitle,
 )
 from .report import (
+    METRIC_DEFINITIONS,
     SUITE_METRICS,
     MetricMargin,
     RoutingReport,
@@ -72,6 +77,7 @@ __all__ = [
     "DEEP_SLOTS",
     "GROUPS",
     "GROUP_PAIRS",
+    "METRIC_DEFINITIONS",
     "MIDDLE_SLOTS",
     "NUM_SLOTS",
     "SHALLOW_SLOTS",

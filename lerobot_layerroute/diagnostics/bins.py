@@ -11,6 +11,11 @@ weights are first mapped onto the six memory slots V1..V6 (:func:`to_slots`, wit
 per-site slot label of each candidate from :func:`lerobot_layerroute.routing.boundary_slot`):
 the weights of candidates sharing a slot add up and slots a site cannot read get 0. The
 slot distributions, all of length 6, are then averaged as for StarVLA.
+
+Because of the causal memory an early pi0.5 bin is concentrated on the first slots even
+under uniform routing, so the reports measure each bin against
+:meth:`BinLayout.uniform_dist` (uniform routing over the candidates available in it, the
+bin at initialisation) rather than against uniform over all six slots.
 """
 
 from __future__ import annotations
@@ -122,6 +127,24 @@ class BinLayout:
             else:
                 support.update(range(self.num_slots))
         return sorted(support)
+
+    def uniform_dist(self, bin_name: str, num_candidates: Mapping[int, int] | None = None) -> np.ndarray:
+        """The bin's slot distribution when every site routes uniformly over its candidates.
+
+        This is the bin at initialisation (the routers' queries start at zero): site ``s``
+        gives ``1 / K_s`` to each of its ``K_s`` candidates, mapped onto the slots as in
+        :func:`to_slots`, and the bin averages its sites as the report does. ``K_s`` is the
+        number of slot labels of the site (``num_slots`` for unlabelled sites) unless
+        ``num_candidates`` gives it. Every StarVLA bin gives uniform over V1..V6; a pi0.5
+        bin mixes its sites' causal memories (E1 of the paper's layout: all mass on V1).
+        """
+        counts = dict(num_candidates or {})
+        dists = []
+        for s in self.bins[bin_name]:
+            k = counts.get(s, len(self.slots[s]) if s in self.slots else self.num_slots)
+            dists.append(to_slots(np.full(k, 1.0 / k), self.site_slots(s, k), self.num_slots))
+        mean = np.mean(dists, axis=0)
+        return mean / mean.sum()
 
     def with_slots(self, slots: Mapping[int, Sequence[int]] | None) -> BinLayout:
         """A copy whose slot labels are updated by ``slots`` (``None`` keeps them)."""

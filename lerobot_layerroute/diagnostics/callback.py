@@ -2,12 +2,17 @@
 
 On a firing step it records the router weights of that step's own training forward
 (``policy.record_routing()``, main process), aggregates them (:func:`aggregate_routing`)
-and logs ``routing/mean_normalized_entropy``, ``routing/mean_deficit``,
-``routing/deficit/<bin>``, ``routing/mds`` and ``routing/js/<pair>`` through
-``trainer.log`` (the trainer's JSONL metrics file and Weights & Biases, with the heatmap as
-the image ``routing/heatmap``; offline mode works); the PNG is also written under
+and logs the scalars of :func:`routing_scalars` through ``trainer.log`` (the trainer's
+JSONL metrics file and Weights & Biases, with the heatmap as the image
+``routing/heatmap``; offline mode works); the PNG is also written under
 ``<output_dir>/routing/``. Other steps cost one modulo test; without the callback nothing
 runs at all (``lerobot-layerroute-train --routing_diagnostics_freq=N`` adds it, 0 does not).
+
+The plain names are measured against initialisation (uniform routing over the candidates
+available in each bin), so an untrained policy of either type logs deficit 0, normalised
+entropy 1 and MDS 0; ``*_k6`` is the paper's fixed ``K = 6`` formula and ``*_raw`` /
+``*_at_init`` the paper's JS/MDS of the routing and of uniform routing. For StarVLA (every
+site reads all six slots) the plain names equal the paper's formula.
 """
 
 from __future__ import annotations
@@ -74,13 +79,33 @@ class RoutingDiagnostics(Callback):
 
 
 def routing_scalars(report: RoutingReport) -> dict[str, float]:
-    """Flat scalars of a report (NaN-free), keyed ``routing/...``."""
+    """Flat scalars of a report (NaN-free), keyed ``routing/...``.
+
+    * ``routing/mean_normalized_entropy``, ``routing/mean_deficit``, ``routing/deficit/<bin>``:
+      ``H / H_init`` and ``1 - H / H_init``, against uniform routing over the candidates
+      available in each bin (1 / 0 at initialisation; StarVLA: the paper's ``1 - H / log 6``),
+      means over the bins with a choice (at least two readable slots);
+    * ``routing/mean_normalized_entropy_k6``, ``routing/mean_deficit_k6``,
+      ``routing/deficit_k6/<bin>``: the paper's ``H / log 6`` applied as is, every bin
+      (pi0.5: also counts the causal memory's availability, nonzero at initialisation);
+    * ``routing/mds``, ``routing/js/<pair>``: change from initialisation (raw - at init; 0
+      at initialisation; StarVLA: the paper's MDS/JS, whose values at init are 0);
+      ``routing/mds_raw``, ``routing/js_raw/<pair>``: the paper's formula on the routing;
+      ``routing/mds_at_init``, ``routing/js_at_init/<pair>``: on uniform routing.
+    """
     out = {
         "routing/mean_normalized_entropy": float(report.mean_normalized_entropy),
         "routing/mean_deficit": float(report.mean_deficit),
+        "routing/mean_normalized_entropy_k6": float(report.mean_normalized_entropy_k6),
+        "routing/mean_deficit_k6": float(report.mean_deficit_k6),
     }
     out.update({f"routing/deficit/{b}": float(v) for b, v in report.bin_deficit.items()})
-    if report.groups:
+    out.update({f"routing/deficit_k6/{b}": float(v) for b, v in report.bin_deficit_k6.items()})
+    if report.groups and report.mds is not None:
         out["routing/mds"] = float(report.mds)
+        out["routing/mds_raw"] = float(report.mds_raw)
+        out["routing/mds_at_init"] = float(report.mds_at_init)
         out.update({f"routing/js/{pair}": float(v) for pair, v in report.pairwise_js.items()})
+        out.update({f"routing/js_raw/{pair}": float(v) for pair, v in report.pairwise_js_raw.items()})
+        out.update({f"routing/js_at_init/{pair}": float(v) for pair, v in report.pairwise_js_at_init.items()})
     return {k: v for k, v in out.items() if not math.isnan(v)}

@@ -51,6 +51,13 @@ def _draw_heatmap(ax: Any, matrix: np.ndarray, cols: Sequence[str], rows: Sequen
     return im
 
 
+def _mds_label(report: RoutingReport) -> str:
+    """``"MDS 0.205"`` where uniform routing has MDS 0 (StarVLA), else raw and at-init values."""
+    if abs(report.mds_at_init or 0.0) < 1e-12:
+        return f"MDS {report.mds_raw:.3f}"
+    return f"MDS {report.mds_raw:.3f}, {report.mds_at_init:.3f} at init"
+
+
 def plot_routing_heatmap(
     report: RoutingReport, path: str | Path, title: str | None = None, dpi: int = 120
 ) -> Path:
@@ -62,7 +69,7 @@ def plot_routing_heatmap(
     ax.set_xlabel("router bin")
     ax.set_ylabel("VLM layer")
     if title is None:
-        title = f"Routing over VLM layers (MDS {report.mds:.3f})" if report.mds is not None else "Routing"
+        title = f"Routing over VLM layers ({_mds_label(report)})" if report.mds is not None else "Routing"
     ax.set_title(title, fontsize=10)
     fig.colorbar(im, ax=ax, label=r"mean routing weight $\bar\alpha_n^{(b)}$")
     fig.tight_layout()
@@ -130,7 +137,10 @@ def plot_entropy_over_training(
     late_window: tuple[float, float] | None = None,
     dpi: int = 120,
 ) -> Path:
-    """Normalised entropy ``H / log K`` and deficit ``1 - H / log K`` over training steps (Fig. 2).
+    """Normalised entropy and deficit over training steps (Fig. 2).
+
+    Pass the reports' headline values (:func:`~.report.training_curve`: ``H / H_init``,
+    which is the paper's ``H / log K`` for StarVLA) or the fixed-K ones (``*_k6``).
 
     ``normalized_entropy`` is ``[T]`` (e.g. the mean over bins) or ``[T, bins]``; for the
     latter the line is the mean over bins and the band its min..max across bins.
@@ -171,11 +181,30 @@ def plot_entropy_over_training(
 
 
 def plot_site_diagnostics(report: RoutingReport, path: str | Path, dpi: int = 120) -> Path:
-    """Fig. 3: bin deficits with group means (top) and pairwise group JS with the MDS (bottom)."""
+    """Fig. 3: bin deficits with group means (top) and pairwise group JS with the MDS (bottom).
+
+    The top panel shows the deficit against initialisation (``bin_deficit``; the paper's
+    ``1 - H / log 6`` for StarVLA) and, where some bin cannot read every slot (pi0.5), the
+    fixed-K deficit ``bin_deficit_k6`` as hollow markers. The bottom panel shows the JS of
+    the routing (bars) next to its value at initialisation (black ticks, 0 for StarVLA);
+    the legend gives the MDS and its change from initialisation.
+    """
     fig = Figure(figsize=(5.5, 5.0))
     top = fig.add_subplot(2, 1, 1)
     xs = np.arange(len(report.bin_names))
-    top.plot(xs, [report.bin_deficit[b] for b in report.bin_names], "o", color="C0", label="bin")
+    top.plot(
+        xs, [report.bin_deficit[b] for b in report.bin_names], "o", color="C0", label="bin, against init"
+    )
+    if not report.full_support and report.bin_deficit_k6:
+        top.plot(
+            xs,
+            [report.bin_deficit_k6[b] for b in report.bin_names],
+            "o",
+            mfc="none",
+            color="C7",
+            label="bin, fixed K=6",
+        )
+        top.legend(fontsize=7)
     index = {b: i for i, b in enumerate(report.bin_names)}
     for g, members in report.groups.items():
         cx = float(np.mean([index[b] for b in members]))
@@ -192,14 +221,27 @@ def plot_site_diagnostics(report: RoutingReport, path: str | Path, dpi: int = 12
     top.set_ylabel(r"deficit $\Delta_H$")
     top.grid(alpha=0.3)
     bottom = fig.add_subplot(2, 1, 2)
-    names = list(report.pairwise_js)
+    names = list(report.pairwise_js_raw)
     if names:
-        vals = [report.pairwise_js[k] for k in names]
-        bottom.bar(range(len(names)), vals, color="C2")
-        bottom.set_xticks(range(len(names)), labels=names)
+        xs = np.arange(len(names))
+        bottom.bar(xs, [report.pairwise_js_raw[k] for k in names], color="C2")
+        if any(abs(report.pairwise_js_at_init[k]) > 1e-12 for k in names):
+            bottom.plot(
+                xs,
+                [report.pairwise_js_at_init[k] for k in names],
+                "_",
+                color="k",
+                ms=30,
+                mew=2,
+                label="at init",
+            )
+        bottom.set_xticks(xs, labels=names)
         if report.mds is not None:
-            bottom.axhline(report.mds, ls="--", color="k", label=f"MDS {report.mds:.3f}")
-            bottom.legend(fontsize=8)
+            label = _mds_label(report)
+            if abs(report.mds_at_init or 0.0) >= 1e-12:
+                label += f" (change {report.mds:+.3f})"
+            bottom.axhline(report.mds_raw, ls="--", color="k", label=label)
+        bottom.legend(fontsize=8)
     bottom.set_ylabel("JS (nats)")
     bottom.grid(alpha=0.3, axis="y")
     fig.tight_layout()

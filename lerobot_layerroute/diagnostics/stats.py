@@ -24,6 +24,9 @@ import numpy as np
 #: Tolerance on ``sum(p) == 1`` accepted by the statistics.
 SUM_TOL = 1e-3
 
+#: A reference distribution with at most this entropy (nats) has a single entry: no choice.
+NO_CHOICE_ENTROPY = 1e-12
+
 #: Zero-based slot indices of the paper's depth groups over the six-slot memory V1..V6.
 SHALLOW_SLOTS: tuple[int, ...] = (0, 1)  # V1, V2
 MIDDLE_SLOTS: tuple[int, ...] = (2, 3)  # V3, V4
@@ -89,27 +92,47 @@ def entropy(p: Any) -> float | np.ndarray:
     return _scalar(-_xlogy(arr, arr).sum(axis=-1))
 
 
-def normalized_entropy(p: Any) -> float | np.ndarray:
-    """``H(p) / log K`` with ``K = p.shape[-1]``: 1 for uniform, 0 for one-hot.
+def normalized_entropy(p: Any, reference: Any | None = None) -> float | np.ndarray:
+    """``H(p) / log K`` with ``K = p.shape[-1]``, or ``H(p) / H(reference)``: 1 for uniform, 0 for one-hot.
 
-    ``K`` is the number of candidates of *this* distribution, so sites with different
-    candidate counts are each normalised by their own maximum (the log base cancels). A
-    single-candidate distribution (``K = 1``) has no choice to make and is defined as
-    normalised entropy 1 (deficit 0, no selectivity).
+    Without ``reference`` this is the paper's ``H / log K``: ``K`` is the number of
+    candidates of *this* distribution, so sites with different candidate counts are each
+    normalised by their own maximum (the log base cancels). A single-candidate
+    distribution (``K = 1``) has no choice to make and is defined as normalised entropy 1
+    (deficit 0, no selectivity).
+
+    With ``reference`` (a distribution of the same length, or a batch broadcasting against
+    ``p``), the entropy is measured against that of the reference: the routing reports pass
+    the distribution that uniform routing over the available candidates gives (the value
+    at initialisation), so a bin reads 1 at initialisation whatever its candidates. For
+    ``reference`` uniform over all ``K`` entries this is ``H / log K`` again. Where the
+    reference has no entropy (all its mass on one entry: nothing to choose) the result is
+    1. The ratio can exceed 1 when ``p`` is more spread than ``reference``.
     """
     arr = check_distribution(p)
-    k = arr.shape[-1]
-    if k == 1:
-        return _scalar(np.ones(arr.shape[:-1]))
-    return _scalar(-_xlogy(arr, arr).sum(axis=-1) / math.log(k))
+    if reference is None:
+        k = arr.shape[-1]
+        if k == 1:
+            return _scalar(np.ones(arr.shape[:-1]))
+        return _scalar(-_xlogy(arr, arr).sum(axis=-1) / math.log(k))
+    ref = check_distribution(reference)
+    if ref.shape[-1] != arr.shape[-1]:
+        raise ValueError(f"reference has K={ref.shape[-1]} entries, p has K={arr.shape[-1]}.")
+    h = -_xlogy(arr, arr).sum(axis=-1)
+    h_ref = np.broadcast_to(-_xlogy(ref, ref).sum(axis=-1), h.shape)
+    choice = h_ref > NO_CHOICE_ENTROPY
+    out = np.ones(h.shape)
+    out[choice] = h[choice] / h_ref[choice]
+    return _scalar(out)
 
 
-def entropy_deficit(p: Any) -> float | np.ndarray:
+def entropy_deficit(p: Any, reference: Any | None = None) -> float | np.ndarray:
     """Normalised entropy deficit ``Delta_H = 1 - H(p) / log K`` (0 uniform, 1 one-hot).
 
-    ``K = p.shape[-1]`` per distribution, as in :func:`normalized_entropy`.
+    ``K = p.shape[-1]`` per distribution, as in :func:`normalized_entropy`; with
+    ``reference``, ``1 - H(p) / H(reference)`` (0 where the reference has no entropy).
     """
-    return _scalar(1.0 - np.asarray(normalized_entropy(p)))
+    return _scalar(1.0 - np.asarray(normalized_entropy(p, reference)))
 
 
 def kl_divergence(p: Any, q: Any) -> float | np.ndarray:

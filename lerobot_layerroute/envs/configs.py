@@ -9,6 +9,13 @@ Features (``env_to_policy_features``): ``observation.images.<camera>`` (3, heigh
 ``observation.state`` (see :mod:`.tasks`) and ``action``; the instruction reaches the policy
 as ``batch["task"]``; success is the environment's own signal.
 
+``--env.task`` takes one task id or a comma-separated list, as LeRobot's LIBERO and MetaWorld
+envs do: ``lerobot-eval`` then reports each task apart, and ``lerobot-layerroute-record``
+writes every task, each with its own instruction, into one dataset. The tasks must share the
+action size; their states are zero-padded at the end to ``--env.state_pad_to`` (default: the
+largest state among them), so a policy trained on Reach + Push evaluates on Reach alone with
+``--env.state_pad_to=31``.
+
 When ``lerobot-eval`` is given ``--policy.path``, :meth:`GymnasiumRoboticsEnv.create_envs`
 first compares that checkpoint's features with the env's and stops with a
 :class:`~.features.FeatureMismatchError` naming each mismatched key and both shapes
@@ -35,7 +42,7 @@ ENV_TYPE = "gymnasium_robotics"
 @EnvConfig.register_subclass(ENV_TYPE)
 @dataclass
 class GymnasiumRoboticsEnv(EnvConfig):
-    #: A task id of :data:`~.tasks.TASKS` (Fetch*-v4, AdroitHand*-v1).
+    #: A task id of :data:`~.tasks.TASKS` (Fetch*-v4, AdroitHand*-v1), or several, comma-separated.
     task: str | None = "FetchReach-v4"
     #: Control rate; ``None``: the task's (Fetch 25, Adroit 100).
     fps: int | None = None
@@ -45,8 +52,11 @@ class GymnasiumRoboticsEnv(EnvConfig):
     cameras: str = ""
     observation_height: int = 64
     observation_width: int = 64
-    #: The instruction sent as ``batch["task"]``; ``None``: the task's own.
+    #: The instruction sent as ``batch["task"]``; ``None``: the task's own (one task only).
     instruction: str | None = None
+    #: Zero-pad ``observation.state`` at the end to this size; ``None``: the largest state of
+    #: the tasks (no padding for one task).
+    state_pad_to: int | None = None
     #: End an episode at its first success (the success rate is the same; rollouts are shorter).
     terminate_on_success: bool = True
     #: Keep the velocity terms in the Fetch state (false: positions and goal only, see .tasks).
@@ -59,22 +69,40 @@ class GymnasiumRoboticsEnv(EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        spec = self.task_spec
+        specs = self.task_specs
+        spec = specs[0]
         cameras = self.camera_names
-        unknown = [c for c in cameras if c not in spec.cameras]
-        if unknown:
+        for each in specs:
+            unknown = [c for c in cameras if c not in each.cameras]
+            if unknown:
+                raise ValueError(
+                    f"--env.cameras={self.cameras!r}: {', '.join(unknown)} not available for "
+                    f"{each.task_id}; choose from {', '.join(each.cameras)}."
+                )
+        if len(specs) > 1:
+            ids = ", ".join(s.task_id for s in specs)
+            if len({s.action_dim for s in specs}) > 1:
+                raise ValueError(f"--env.task={self.task}: the tasks' action sizes differ ({ids}).")
+            if len({s.fps for s in specs}) > 1:
+                raise ValueError(f"--env.task={self.task}: the tasks' control rates differ ({ids}).")
+            if self.instruction is not None:
+                raise ValueError(
+                    "--env.instruction replaces one task's instruction; with several tasks each keeps its own."
+                )
+        largest = max(s.state_size(self.state_velocities) for s in specs)
+        if self.state_pad_to is not None and self.state_pad_to < largest:
             raise ValueError(
-                f"--env.cameras={self.cameras!r}: {', '.join(unknown)} not available for {spec.task_id}; "
-                f"choose from {', '.join(spec.cameras)}."
+                f"--env.state_pad_to={self.state_pad_to} is smaller than the state of --env.task={self.task} "
+                f"({largest} values)."
             )
         for name in ("observation_height", "observation_width"):
             if getattr(self, name) < 8:
                 raise ValueError(f"--env.{name} must be >= 8, got {getattr(self, name)}.")
         if self.episode_length is not None and self.episode_length < 1:
             raise ValueError(f"--env.episode_length must be >= 1, got {self.episode_length}.")
-        if not self.state_velocities and spec.velocity_slice is None:
+        if not self.state_velocities and any(s.velocity_slice is None for s in specs):
             raise ValueError(
-                f"--env.state_velocities=false is only available for the Fetch tasks, not {spec.task_id}."
+                f"--env.state_velocities=false is only available for the Fetch tasks, not {self.task}."
             )
         if self.fps is None:
             self.fps = spec.fps
@@ -88,8 +116,18 @@ class GymnasiumRoboticsEnv(EnvConfig):
             self.features_map[f"pixels/{cam}"] = f"{OBS_IMAGES}.{cam}"
 
     @property
+    def task_ids(self) -> list[str]:
+        """The ids of ``--env.task`` (one, or several comma-separated)."""
+        return [t.strip() for t in str(self.task).split(",") if t.strip()]
+
+    @property
+    def task_specs(self) -> list[TaskSpec]:
+        return [get_task(t) for t in self.task_ids] or [get_task(self.task)]
+
+    @property
     def task_spec(self) -> TaskSpec:
-        return get_task(self.task)
+        """The first task's spec (the only one for a single task)."""
+        return self.task_specs[0]
 
     @property
     def camera_names(self) -> list[str]:
@@ -97,11 +135,15 @@ class GymnasiumRoboticsEnv(EnvConfig):
 
     @property
     def state_dim(self) -> int:
-        return self.task_spec.state_size(self.state_velocities)
+        """Size of ``observation.state`` (after padding)."""
+        if self.state_pad_to is not None:
+            return self.state_pad_to
+        return max(s.state_size(self.state_velocities) for s in self.task_specs)
 
     @property
     def max_episode_steps(self) -> int:
-        return self.task_spec.episode_length if self.episode_length is None else self.episode_length
+        longest = max(s.episode_length for s in self.task_specs)
+        return longest if self.episode_length is None else self.episode_length
 
     @property
     def task_description(self) -> str:
@@ -117,36 +159,45 @@ class GymnasiumRoboticsEnv(EnvConfig):
 
     @property
     def gym_kwargs(self) -> dict:
-        """Keyword arguments of :func:`~.wrapper.make_robotics_env` (one environment)."""
+        """Keyword arguments of :func:`~.wrapper.make_robotics_env` (the first task's environment)."""
+        return self.task_kwargs(self.task_spec.task_id)
+
+    def task_kwargs(self, task_id: str) -> dict:
+        """Keyword arguments of :func:`~.wrapper.make_robotics_env` for one of the tasks."""
+        spec = get_task(task_id)
         return {
-            "task": self.task,
+            "task": task_id,
             "cameras": tuple(self.camera_names),
             "height": self.observation_height,
             "width": self.observation_width,
-            "episode_length": self.max_episode_steps,
-            "instruction": self.task_description,
+            "episode_length": spec.episode_length if self.episode_length is None else self.episode_length,
+            "instruction": self.instruction or spec.instruction,
             "terminate_on_success": self.terminate_on_success,
             "shadows": self.render_shadows,
             "state_velocities": self.state_velocities,
+            "state_pad_to": self.state_dim,
         }
 
     def make_env(self):
-        """One wrapped (non-vectorised) environment."""
+        """One wrapped (non-vectorised) environment of the first task."""
         return make_robotics_env(**self.gym_kwargs)
 
     def create_envs(
         self, n_envs: int, use_async_envs: bool = False
     ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """``{task_id: {0: VectorEnv}}`` with ``n_envs`` copies (async ones in forkserver workers)."""
+        """``{task_id: {0: VectorEnv}}``, each with ``n_envs`` copies (async ones in forkserver workers)."""
         if self.check_checkpoint_features:
             self.check_cli_checkpoint()
-        factory = partial(make_robotics_env, **self.gym_kwargs)
         kwargs = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
-        if use_async_envs and n_envs > 1:
-            vec = gym.vector.AsyncVectorEnv([factory] * n_envs, context="forkserver", **kwargs)
-        else:
-            vec = gym.vector.SyncVectorEnv([factory] * n_envs, **kwargs)
-        return {str(self.task): {0: vec}}
+        envs = {}
+        for task_id in self.task_ids:
+            factory = partial(make_robotics_env, **self.task_kwargs(task_id))
+            if use_async_envs and n_envs > 1:
+                vec = gym.vector.AsyncVectorEnv([factory] * n_envs, context="forkserver", **kwargs)
+            else:
+                vec = gym.vector.SyncVectorEnv([factory] * n_envs, **kwargs)
+            envs[task_id] = {0: vec}
+        return envs
 
     def check_cli_checkpoint(self) -> None:
         """Check the ``--policy.path`` of the running command (as ``lerobot-eval`` reads it), if any."""

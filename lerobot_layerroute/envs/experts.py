@@ -131,14 +131,61 @@ class FetchExpert:
 
 
 class RandomExpert:
-    """Uniform random actions in [-1, 1] (for tasks without a scripted expert, e.g. Adroit)."""
+    """Uniform random actions in the action box (any env; e.g. Adroit or LIBERO smoke tests)."""
 
-    def __init__(self, spec: TaskSpec, rng: np.random.Generator) -> None:
-        self.spec = spec
+    def __init__(self, low: np.ndarray, high: np.ndarray, rng: np.random.Generator) -> None:
+        self.low = np.broadcast_to(np.asarray(low, dtype=np.float64), np.shape(high))
+        self.high = np.asarray(high, dtype=np.float64)
         self.rng = rng
 
     def reset(self) -> None:
         pass
 
-    def __call__(self, state: np.ndarray) -> np.ndarray:
-        return self.rng.uniform(-1.0, 1.0, size=self.spec.action_dim).astype(np.float32)
+    def __call__(self, observation: object) -> np.ndarray:
+        return self.rng.uniform(self.low, self.high).astype(np.float32)
+
+
+class FetchStateExpert:
+    """A :class:`FetchExpert` fed from an env observation (``agent_pos``, padding removed)."""
+
+    def __init__(self, expert: FetchExpert, state_dim: int) -> None:
+        self.expert = expert
+        self.state_dim = state_dim
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def __call__(self, observation: dict) -> np.ndarray:
+        return self.expert(np.asarray(observation["agent_pos"])[: self.state_dim])
+
+
+class MetaWorldExpert:
+    """MetaWorld's own scripted policy for the task of one LeRobot ``MetaworldEnv``.
+
+    LeRobot's wrapper keeps only the first four values of MetaWorld's 39-D observation
+    (``agent_pos``), while the scripted policies (``metaworld.policies``, chosen by LeRobot's
+    ``TASK_POLICY_MAPPING`` as ``env.expert_policy``) read all 39; the wrapper's
+    observation formatting is therefore wrapped to keep the raw vector it formats.
+    """
+
+    def __init__(self, env: object) -> None:
+        policy = getattr(env, "expert_policy", None)
+        if policy is None or not hasattr(env, "_format_raw_obs"):
+            raise ValueError(f"{type(env).__name__} is not LeRobot's MetaworldEnv (no expert_policy).")
+        self.policy = policy
+        self.raw: np.ndarray | None = None
+        format_raw = env._format_raw_obs
+
+        def keep_raw(raw_obs: np.ndarray):
+            self.raw = np.asarray(raw_obs, dtype=np.float64)
+            return format_raw(raw_obs)
+
+        env._format_raw_obs = keep_raw
+
+    def reset(self) -> None:
+        pass
+
+    def __call__(self, observation: object) -> np.ndarray:
+        if self.raw is None:
+            raise RuntimeError("MetaWorldExpert: reset the environment before asking for an action.")
+        return np.clip(np.asarray(self.policy.get_action(self.raw), dtype=np.float32), -1.0, 1.0)

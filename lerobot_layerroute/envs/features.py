@@ -14,25 +14,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from lerobot.configs import FeatureType, PolicyFeature
-from lerobot.utils.constants import OBS_IMAGES
+from lerobot.configs import PolicyFeature
 
-#: Cameras pi0.5 adds by itself (``empty_cameras``); an env never provides them.
-_EMPTY_CAMERA_PREFIX = f"{OBS_IMAGES}.empty_camera_"
+from lerobot_layerroute.policies.feature_check import FeatureMismatchError, as_feature, feature_mismatches
 
-
-class FeatureMismatchError(ValueError):
-    """A policy's features do not fit an environment's; ``mismatches`` holds one line per key."""
-
-    def __init__(self, message: str, mismatches: list[str]) -> None:
-        super().__init__(message)
-        self.mismatches = mismatches
-
-
-def _as_feature(value: Any) -> PolicyFeature:
-    if isinstance(value, PolicyFeature):
-        return value
-    return PolicyFeature(type=FeatureType(value["type"]), shape=tuple(value["shape"]))
+__all__ = ["FeatureMismatchError", "check_policy_fits_env", "checkpoint_features", "feature_mismatches"]
 
 
 def checkpoint_features(path: str | Path) -> dict[str, PolicyFeature]:
@@ -44,36 +30,8 @@ def checkpoint_features(path: str | Path) -> dict[str, PolicyFeature]:
     features = {}
     for group in ("input_features", "output_features"):
         for key, value in (config.get(group) or {}).items():
-            features[key] = _as_feature(value)
+            features[key] = as_feature(value)
     return features
-
-
-def feature_mismatches(
-    expected: Mapping[str, Any], provided: Mapping[str, Any], hints: Mapping[str, str] | None = None
-) -> list[str]:
-    """One line per key of ``expected`` (a policy's features) that ``provided`` lacks or shapes differently.
-
-    Visual features are compared channel-first, as policies store them. Keys only ``provided``
-    has are fine (a policy may use a subset of the cameras). ``hints`` maps a feature type name
-    (``"VISUAL"``, ``"STATE"``, ``"ACTION"``, ``"missing_camera"``) to advice appended to its lines.
-    """
-    hints = dict(hints or {})
-    expected = {k: _as_feature(v) for k, v in expected.items() if not k.startswith(_EMPTY_CAMERA_PREFIX)}
-    provided = {k: _as_feature(v) for k, v in provided.items()}
-    lines = []
-    for key, want in expected.items():
-        have = provided.get(key)
-        if have is None:
-            same_type = sorted(k for k, v in provided.items() if v.type is want.type)
-            line = f"{key}: the checkpoint expects {tuple(want.shape)}, the env has no such key"
-            line += f" (its {want.type.name} keys: {', '.join(same_type) or 'none'})"
-            hint = hints.get("missing_camera" if want.type is FeatureType.VISUAL else want.type.name)
-            lines.append(f"{line}; {hint}" if hint else line)
-        elif tuple(have.shape) != tuple(want.shape):
-            line = f"{key}: the checkpoint expects {tuple(want.shape)}, the env gives {tuple(have.shape)}"
-            hint = hints.get(want.type.name)
-            lines.append(f"{line}; {hint}" if hint else line)
-    return lines
 
 
 def check_policy_fits_env(

@@ -50,6 +50,7 @@ class LeRobotRoboticsEnv(gym.Wrapper):
         terminate_on_success: end the episode (``terminated=True``) at the first success.
         shadows: render shadows (software EGL on a CPU: about 4x slower for Adroit).
         state_velocities: keep the velocity terms in the Fetch state (see :mod:`.tasks`).
+        state_pad_to: zero-pad the state at the end to this size (tasks of one dataset share it).
     """
 
     def __init__(
@@ -63,6 +64,7 @@ class LeRobotRoboticsEnv(gym.Wrapper):
         terminate_on_success: bool = True,
         shadows: bool = False,
         state_velocities: bool = True,
+        state_pad_to: int | None = None,
     ) -> None:
         super().__init__(env)
         if not state_velocities and spec.velocity_slice is None:
@@ -72,6 +74,13 @@ class LeRobotRoboticsEnv(gym.Wrapper):
         self.shadows = shadows
         self.state_velocities = state_velocities
         state_dim = spec.state_size(state_velocities)
+        if state_pad_to is not None and state_pad_to < state_dim:
+            raise ValueError(
+                f"state_pad_to={state_pad_to} is smaller than {spec.task_id}'s state ({state_dim})."
+            )
+        self.raw_state_dim = state_dim
+        state_dim = state_dim if state_pad_to is None else int(state_pad_to)
+        self.state_dim = state_dim
         self.task_spec = spec
         self.cameras = tuple(cameras)
         self.height, self.width = int(height), int(width)
@@ -140,9 +149,14 @@ class LeRobotRoboticsEnv(gym.Wrapper):
 
     # -- observations ----------------------------------------------------------------------
     def state(self, obs: Any) -> np.ndarray:
+        """The task's state (:mod:`.tasks`), zero-padded at the end to ``state_dim``."""
         if self.task_spec.family == "fetch":
-            return fetch_state(obs, None if self.state_velocities else self.task_spec.velocity_slice)
-        return np.asarray(obs, dtype=np.float32).reshape(-1)
+            state = fetch_state(obs, None if self.state_velocities else self.task_spec.velocity_slice)
+        else:
+            state = np.asarray(obs, dtype=np.float32).reshape(-1)
+        if state.shape[0] < self.state_dim:
+            state = np.concatenate([state, np.zeros(self.state_dim - state.shape[0], dtype=np.float32)])
+        return state
 
     def _observation(self, obs: Any) -> dict[str, Any]:
         return {"pixels": self._render_cameras(), "agent_pos": self.state(obs)}
@@ -189,6 +203,7 @@ def make_robotics_env(
     terminate_on_success: bool = True,
     shadows: bool = False,
     state_velocities: bool = True,
+    state_pad_to: int | None = None,
 ) -> LeRobotRoboticsEnv:
     """Build one wrapped environment (module-level so that async vector envs can pickle it)."""
     default_mujoco_gl()
@@ -208,4 +223,5 @@ def make_robotics_env(
         terminate_on_success=terminate_on_success,
         shadows=shadows,
         state_velocities=state_velocities,
+        state_pad_to=state_pad_to,
     )

@@ -9,6 +9,7 @@ processor steps.
 import importlib
 import pkgutil
 
+from . import normalization  # noqa: F401  (registers the multi-source (un)normaliser steps)
 from .pi05_layerroute import PI05LayerRouteConfig
 from .starvla_layerroute import StarVLALayerRouteConfig
 

@@ -24,6 +24,8 @@ from torch import nn
 
 from lerobot_layerroute.routing import RoutingLayout, RoutingRecorder
 
+from .feature_check import ActionFeatureCheck
+
 #: Attribute of a policy's inner model (``policy.model``) that holds every LayerRoute module.
 ROUTING_MODULE = "layerroute"
 #: ``state_dict`` prefix of every tensor LayerRoute adds (the routing parameter group).
@@ -69,7 +71,7 @@ class RoutedModel:
         return {name: n for name, n in counts.items() if n}
 
 
-class LayerRoutePolicy:
+class LayerRoutePolicy(ActionFeatureCheck):
     """Mixin of both policy classes: the routing surface that code outside ``policies/`` uses."""
 
     model: RoutedModel
@@ -87,6 +89,14 @@ class LayerRoutePolicy:
     def is_routing_key(key: str) -> bool:
         """Whether a ``state_dict`` key belongs to LayerRoute (parameters and buffers)."""
         return key.startswith(ROUTING_PREFIX)
+
+    def remember_checkpoint_features(self, saved: Any) -> None:
+        """Keep the output features of a checkpoint of this package (``saved``: its config), so
+        the first inference can compare them with the env's (:class:`ActionFeatureCheck`).
+        Base checkpoints of other policy types (e.g. LeRobot's ``pi05``) are a starting point
+        for new features, so they are not kept."""
+        if type(saved) is type(self.config):
+            self.checkpoint_output_features = dict(saved.output_features)
 
     @contextlib.contextmanager
     def record_routing(self) -> Iterator[RoutingRecorder]:

@@ -83,6 +83,11 @@ class ServedPolicy:
             on CUDA with ``reduce-overhead`` (CUDA graphs).
         inputs: frame resizing and sender key names (:class:`~.inputs.InputOptions`).
         profile: a benchmark's observation/action conventions (:mod:`.profiles`), or None.
+        norm_source: for a checkpoint trained on a mixture (``--dataset.mixture``), the source
+            whose statistics normalise observations and un-normalise actions (required when
+            it has several; default: the config's ``norm_source``). Observations are then
+            checked against that source's own features (its state size and cameras) and
+            actions come back at its action size.
     """
 
     def __init__(
@@ -94,6 +99,7 @@ class ServedPolicy:
         compile_step: bool = False,
         inputs: InputOptions | None = None,
         profile: Profile | None = None,
+        norm_source: str | None = None,
     ) -> None:
         from lerobot.configs import FeatureType, PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
@@ -127,6 +133,7 @@ class ServedPolicy:
             config.compile_denoise_step = True
             config.compile_mode = "reduce-overhead" if torch.device(device).type == "cuda" else "default"
         self.config = config
+        self.norm_source, source_features = self._choose_norm_source(config, norm_source)
         self.policy = get_policy_class(config.type).from_pretrained(str(self.checkpoint), config=config)
         self.policy.to(device)
         self.policy.eval()
@@ -135,6 +142,10 @@ class ServedPolicy:
             pretrained_path=str(self.checkpoint),
             preprocessor_overrides={"device_processor": {"device": device}},
         )
+        if self.norm_source is not None:
+            from lerobot_layerroute.policies.normalization import select_norm_source
+
+            select_norm_source(self.norm_source, self.preprocessor, self.postprocessor)
         self.seed = seed
         self.image_features = {
             k: tuple(f.shape)
@@ -145,7 +156,42 @@ class ServedPolicy:
             k: tuple(f.shape) for k, f in config.input_features.items() if f.type is not FeatureType.VISUAL
         }
         self.action_shape = tuple(config.output_features["action"].shape)
+        if source_features is not None:  # one source of a mixture: its cameras and state size
+            self.image_features = {k: v for k, v in self.image_features.items() if k in source_features}
+            self.vector_features = {
+                k: tuple(source_features[k].shape) for k in self.vector_features if k in source_features
+            }
         self._set_inputs(inputs or InputOptions(), profile)
+
+    def _choose_norm_source(self, config: Any, norm_source: str | None) -> tuple[str | None, dict | None]:
+        """The mixture source to serve (checked) and its features; ``(None, None)`` for a
+        single-dataset checkpoint. Sets ``config.norm_source`` and the action feature to the source's."""
+        from lerobot_layerroute.policies.normalization import (
+            NormSourceError,
+            checkpoint_sources,
+            missing_source_error,
+            unknown_source_error,
+        )
+
+        mixture = checkpoint_sources(self.checkpoint)
+        if mixture is None:
+            if norm_source is not None:
+                raise NormSourceError(
+                    f"--norm-source {norm_source}: {self.checkpoint} was trained on one dataset; its "
+                    "statistics need no choice (leave --norm-source out)."
+                )
+            return None, None
+        name = norm_source or getattr(config, "norm_source", None)
+        if name is None:
+            if len(mixture.sources) > 1:
+                raise missing_source_error(mixture.sources)
+            name = mixture.sources[0]
+        if name not in mixture.sources:
+            raise unknown_source_error(name, mixture.sources)
+        if hasattr(config, "norm_source"):
+            config.norm_source = name
+        config.output_features = {**config.output_features, "action": mixture.action_feature(name)}
+        return name, mixture.source_features[name]
 
     @property
     def camera_keys(self) -> list[str]:
@@ -205,6 +251,7 @@ class ServedPolicy:
             "images": {k: list(v) for k, v in self.image_features.items()},
             "vectors": {k: list(v) for k, v in self.vector_features.items()},
             "action_dim": int(self.action_shape[0]),
+            "norm_source": self.norm_source,
             "chunk_size": self.chunk_size,
             "n_action_steps": self.n_action_steps,
             "task_keys": list(TASK_KEYS),

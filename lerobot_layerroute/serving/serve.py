@@ -5,6 +5,7 @@
     lerobot-layerroute-serve --checkpoint outputs/train/checkpoints/last/pretrained_model \\
         --host 127.0.0.1 --port 8000 --device cpu [--protocol openpi|starvla|vla-eval] \\
         [--profile libero|simplerenv-widowx|simplerenv-google] [--dtype bfloat16] [--compile]
+        [--norm-source NAME]   # a checkpoint trained on a mixture: whose statistics to use
 
 Prints ``[serve] listening on ws://HOST:PORT`` once the socket is bound (``--port 0`` picks
 a free port) and serves until interrupted (Ctrl-C / SIGTERM).
@@ -104,6 +105,13 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="a benchmark's observation/action conventions (lerobot_layerroute.serving.profiles)",
     )
     parser.add_argument(
+        "--norm-source",
+        default=None,
+        metavar="NAME",
+        help="a checkpoint trained on a mixture (--dataset.mixture): the source whose statistics "
+        "normalise observations and un-normalise actions (required when it has several sources)",
+    )
+    parser.add_argument(
         "--profile-option",
         action="append",
         default=[],
@@ -135,6 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             compile_step=args.compile,
             inputs=inputs,
             profile=profile,
+            norm_source=args.norm_source,
         )
     except (FileNotFoundError, ValueError) as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)

@@ -46,6 +46,8 @@ def make_synthetic_dataset(
     action_dim: int = 3,
     fps: int = 10,
     seed: int = 0,
+    value_scale: float = 1.0,
+    value_offset: float = 0.0,
 ) -> LeRobotDataset:
     """Write a random image dataset at ``root`` (which must not exist yet) and return it.
 
@@ -53,7 +55,8 @@ def make_synthetic_dataset(
     images), ``observation.state`` (``state_dim``) and ``action`` (``action_dim``),
     float32. Episode ``e`` uses task ``SYNTHETIC_TASKS[e % 2]``. States follow a smooth
     random walk and actions are the next state's first ``action_dim`` entries plus noise,
-    so there is something to learn.
+    so there is something to learn. States and actions are written as ``value * value_scale +
+    value_offset`` (datasets with clearly different statistics, e.g. for mixtures).
     """
     rng = np.random.default_rng(seed)
     features: dict[str, dict] = {
@@ -79,8 +82,8 @@ def make_synthetic_dataset(
                 f"{OBS_IMAGES}.{cam}": rng.integers(0, 256, size=(image_size, image_size, 3), dtype=np.uint8)
                 for cam in cameras
             }
-            frame[OBS_STATE] = state
-            frame[ACTION] = action
+            frame[OBS_STATE] = (state * value_scale + value_offset).astype(np.float32)
+            frame[ACTION] = (action * value_scale + value_offset).astype(np.float32)
             frame["task"] = task
             dataset.add_frame(frame)
             state = next_state

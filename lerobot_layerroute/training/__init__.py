@@ -8,12 +8,14 @@ takes ``lerobot-train``'s flags plus ``--trainer.*``. Components, one job each:
 * :mod:`.strategy`   recipe -> plan -> ``Accelerator`` (single / DDP / DeepSpeed ZeRO / FSDP)
 * :mod:`.seeding`    seed + rank, worker and per-sample seeds
 * :mod:`.data`       rank-sharded, seed-only sampler and a resumable loader
+* :mod:`.mixture`    ``--dataset.mixture``: multi-source datasets, weighted sampling, per-source normalisation
 * :mod:`.optim`      AdamW over the policy's parameter groups, the policy's schedule
 * :mod:`.checkpoint` atomic checkpoints, keep-last-k, ``last``, exact resume
 * :mod:`.runlog`     ``RunLog``: the JSONL metrics file and Weights & Biases behind ``Trainer.log``
 * :mod:`.callbacks`  progress, metrics reduction, checkpointing, evaluation, hub push
 * :mod:`.runtime`    the runtime record beside the checkpoints
 * :mod:`.trainer`    ``Trainer.fit`` and ``Trainer.log``: the loop, with hooks and no policy-specific code
+* :mod:`.nonfinite`  non-finite batches, losses and gradients skip the step on every rank
 * :mod:`.cli`        parse a ``TrainConfig`` (sub)class from the command line, dry run, fit
 """
 
@@ -21,9 +23,11 @@ from .callbacks import Callback
 from .config import TrainConfig, TrainerConfig
 from .errors import (
     DatasetUnavailableError,
+    NonFiniteTrainingError,
     RecipeError,
     ResumeError,
     TrainerSetupError,
+    TrainingAbortedError,
     UnknownPolicyTypeError,
 )
 from .runlog import RunLog
@@ -33,6 +37,7 @@ __all__ = [
     "Callback",
     "DatasetUnavailableError",
     "FitResult",
+    "NonFiniteTrainingError",
     "RecipeError",
     "ResumeError",
     "RunLog",
@@ -40,5 +45,6 @@ __all__ = [
     "Trainer",
     "TrainerConfig",
     "TrainerSetupError",
+    "TrainingAbortedError",
     "UnknownPolicyTypeError",
 ]

@@ -154,10 +154,13 @@ class ProgressBar(Callback):
 class MetricsLogger(Callback):
     """Rank-reduced training metrics every ``log_freq`` steps (and after the last), via ``trainer.log``.
 
-    Logged: ``loss`` (mean over ranks and the window), ``grad_norm``, every group's
+    Steps the trainer skipped (non-finite data, loss or gradients: ``metrics["skipped"]``) are
+    left out of the window; the trainer logs them itself. Logged: ``loss`` (mean over ranks
+    and the window), ``grad_norm``, every group's
     learning rate (``lr/<group>``), ``samples_per_s`` (global samples per second of the
     slowest rank), ``update_s`` / ``data_s``, peak memory, ``epoch``, and the policy's own
-    scalar outputs (``policy/<name>``). Committed checkpoints go to Weights & Biases.
+    scalar outputs (``policy/<name>``), and with a mixture each source's share of the frames
+    seen so far (``data/share/<source>``). Committed checkpoints go to Weights & Biases.
     """
 
     def __init__(self, log_freq: int) -> None:
@@ -170,17 +173,21 @@ class MetricsLogger(Callback):
         self._window_start = time.perf_counter()
 
     def on_train_batch_end(self, trainer, metrics):
-        for key in ("loss", "update_s", "data_s"):
-            value = _scalar(metrics.get(key))
-            if value is not None:
-                self._sums[key] = self._sums.get(key, 0.0) + value
-        for key, value in metrics.items():
-            if key.startswith("policy/"):
-                value = _scalar(value)
+        if metrics.get("skipped"):  # logged by the trainer; its loss and norm are not the run's
+            metrics = {k: v for k, v in metrics.items() if k.startswith("lr/")}
+        else:
+            for key in ("loss", "update_s", "data_s"):
+                value = _scalar(metrics.get(key))
                 if value is not None:
                     self._sums[key] = self._sums.get(key, 0.0) + value
-        self._count += 1
-        if self.log_freq > 0 and (trainer.step % self.log_freq == 0 or trainer.step == trainer.cfg.steps):
+            for key, value in metrics.items():
+                if key.startswith("policy/"):
+                    value = _scalar(value)
+                    if value is not None:
+                        self._sums[key] = self._sums.get(key, 0.0) + value
+            self._count += 1
+        due = self.log_freq > 0 and (trainer.step % self.log_freq == 0 or trainer.step == trainer.cfg.steps)
+        if due and self._count:  # every rank skips the same steps: the same count everywhere
             self._flush(trainer, metrics)
 
     def _flush(self, trainer: Trainer, metrics: dict[str, Any]) -> None:
@@ -206,6 +213,7 @@ class MetricsLogger(Callback):
             trainer.plan.global_batch_size * self._count / window if window > 0 else math.nan
         )
         record.update(memory_metrics(acc.device))
+        record.update(getattr(trainer.loader, "metrics", dict)())  # mixtures: data/share/<source>
         self._sums, self._count = {}, 0
         self._window_start = time.perf_counter()
         if not trainer.is_main_process:

@@ -37,7 +37,7 @@ from lerobot.utils.constants import (
     TRAINING_STATE_DIR,
 )
 
-from .errors import ResumeError
+from .errors import NonFiniteTrainingError, ResumeError
 
 MANIFEST = "checkpoint.json"
 TRAINER_STATE = "trainer_state.json"
@@ -74,6 +74,23 @@ def _standalone_state_dict(module) -> dict[str, Any]:
             copies[id(tensor)] = tensor.detach().clone()
         out[name] = copies[id(tensor)]
     return out
+
+
+def check_finite_weights(accelerator: Any, policy: Any, step: int) -> None:
+    """Raise (on every rank alike) if any rank's parameters hold NaN or +-inf."""
+    import torch
+
+    params = [p.detach() for p in accelerator.unwrap_model(policy).parameters() if p.numel()]
+    device = params[0].device if params else accelerator.device
+    bad = torch.stack([~torch.isfinite(p).all().to(device) for p in params]).any() if params else None
+    flag = torch.tensor([0.0 if bad is None else float(bad)], device=accelerator.device)
+    if accelerator.num_processes > 1:
+        flag = accelerator.reduce(flag, reduction="sum")
+    if float(flag.item()) > 0:
+        raise NonFiniteTrainingError(
+            f"Refusing to write the checkpoint of step {step}: the policy's parameters are not finite. "
+            "The previous checkpoint (checkpoints/last) is untouched; resume from it with --resume=true."
+        )
 
 
 def checkpoint_problems(ckpt: Path) -> list[str]:
@@ -194,9 +211,11 @@ class CheckpointManager:
         ``policy`` is the prepared (wrapped) model, ``train_config`` the run's
         ``TrainPipelineConfig`` (saved as ``train_config.json``), ``trainer_state`` what
         ``trainer_state.json`` records; ``before_commit(tmp_dir)`` runs once every file is
-        written and before the checkpoint is renamed into place.
+        written and before the checkpoint is renamed into place. Non-finite weights are never
+        written (:class:`~.errors.NonFiniteTrainingError`; ``last`` keeps pointing at the previous one).
         """
         acc = accelerator
+        check_finite_weights(acc, policy, step)
         tmp, final = self.tmp_dir(step), self.step_dir(step)
         if acc.is_main_process:
             if tmp.exists():

@@ -12,9 +12,11 @@ directly (one process) or under ``accelerate launch --config_file recipes/...``:
         [--trainer.recipe=recipes/accelerate/ddp_8gpu.yaml] [--dry-run]
 
 ``--dry-run`` prints the resolved configuration, strategy and pre-flight checks as JSON
-and exits. ``--resume=true --output_dir=RUN`` continues ``RUN/checkpoints/last``
+and exits; with a tool's ``memory_planner`` also the planned per-GPU peak, and a warning on
+stderr when it does not fit the device (``--trainer.device_memory_gib`` or the GPU's). ``--resume=true --output_dir=RUN`` continues ``RUN/checkpoints/last``
 (``--config_path=<ckpt>/pretrained_model/train_config.json`` names a checkpoint).
-Set-up problems exit with status 2 and a one-line ``error:`` message before anything long runs.
+Set-up problems exit with status 2 and a one-line ``error:`` message before anything long runs;
+so does a run stopped for bad data (``TrainingAbortedError``: ``checkpoints/last`` stays intact).
 """
 
 # No ``from __future__ import annotations`` here: LeRobot's ``parser.wrap`` reads the
@@ -34,7 +36,7 @@ from lerobot.utils.constants import PRETRAINED_MODEL_DIR
 from .callbacks import Callback
 from .checkpoint import resolve_resume_checkpoint
 from .config import TrainConfig
-from .errors import TrainerSetupError, UnknownPolicyTypeError
+from .errors import TrainerSetupError, TrainingAbortedError, UnknownPolicyTypeError
 
 DRY_RUN_FLAGS = ("--dry-run", "--dry_run")
 _TRUE = {"1", "true", "yes", "on", ""}
@@ -134,17 +136,41 @@ def preflight(cfg: TrainConfig) -> dict[str, Any]:
         check_dataset_available(cfg)
         checks["dataset"] = "ok"
     except TrainerSetupError as e:
-        checks["dataset"] = f"unavailable: {e}"
+        from .mixture import MixtureFeatureError
+
+        checks["dataset"] = f"{'unmappable' if isinstance(e, MixtureFeatureError) else 'unavailable'}: {e}"
     if cfg.resume and cfg.checkpoint_path is not None:
         checks["resume_from"] = str(resolve_resume_checkpoint(Path(cfg.checkpoint_path)))
     return checks
 
 
-def dry_run_report(cfg: TrainConfig) -> dict[str, Any]:
+def _describe_mixture(cfg: TrainConfig) -> dict[str, Any]:
+    from .mixture import describe_mixture
+
+    return describe_mixture(cfg)
+
+
+def memory_report(cfg: TrainConfig, plan: Any, memory_planner: Callable[..., Any]) -> dict[str, Any] | None:
+    """The planned per-GPU peak (``memory_planner(cfg, plan)``) against the device; warns on stderr
+    when it does not fit, naming the settings that would (:mod:`.memory_check`)."""
+    from .memory_check import check
+
+    try:
+        report, warning = check(cfg, plan, memory_planner)
+    except Exception as e:  # a planning failure must not stop the dry run
+        logging.getLogger(__name__).debug("memory planning failed", exc_info=True)
+        print(f"warning: no memory plan: {type(e).__name__}: {e}", file=sys.stderr, flush=True)
+        return {"error": f"{type(e).__name__}: {e}"}
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    return report
+
+
+def dry_run_report(cfg: TrainConfig, memory_planner: Callable[..., Any] | None = None) -> dict[str, Any]:
     from .strategy import resolve_plan
 
     plan = resolve_plan(cfg)
-    return {
+    report = {
         "policy_type": cfg.policy.type,
         "strategy": plan.to_dict(),
         "optimizer": {
@@ -154,9 +180,14 @@ def dry_run_report(cfg: TrainConfig) -> dict[str, Any]:
         "scheduler": None
         if cfg.scheduler is None
         else {"type": cfg.scheduler.type, **cfg.to_dict()["scheduler"]},
+        # --dataset.mixture: sources, weights, frames, features after renaming, normalisation.
+        **({"mixture": _describe_mixture(cfg)} if getattr(cfg.dataset, "mixture", None) else {}),
         "checks": preflight(cfg),
         "config": cfg.to_dict(),
     }
+    if memory_planner is not None:
+        report["memory"] = memory_report(cfg, plan, memory_planner)
+    return report
 
 
 def main(
@@ -165,12 +196,15 @@ def main(
     *,
     config_class: type[TrainConfig] = TrainConfig,
     extra_callbacks: Callable[[Any], Sequence[Callback]] | None = None,
+    memory_planner: Callable[[Any, Any], dict[str, Any] | None] | None = None,
 ) -> int:
     """Parse ``argv`` as ``config_class``, then fit; returns the exit status.
 
     The trainer gets its default callbacks, then ``extra_callbacks(cfg)`` (callbacks built
     from the parsed config, e.g. from a subclass's own flags; not called for a dry run),
-    then ``callbacks`` (for scripts and tests).
+    then ``callbacks`` (for scripts and tests). ``memory_planner(cfg, strategy_plan)``: a
+    dry run prints its planned per-GPU peak and checks it against the device
+    (:mod:`.memory_check`).
     """
     from lerobot.utils.utils import init_logging
 
@@ -184,14 +218,14 @@ def main(
         args = prepare_resume_args(args)
         cfg = parse_config(args, config_class)
         if dry_run or cfg.trainer.dry_run:
-            print(json.dumps(dry_run_report(cfg), indent=2, default=str))
+            print(json.dumps(dry_run_report(cfg, memory_planner), indent=2, default=str))
             return 0
         from .trainer import Trainer
 
         extra = list(extra_callbacks(cfg)) if extra_callbacks is not None else []
         Trainer(cfg, callbacks=[*extra, *callbacks]).fit()
-    except (TrainerSetupError, FileExistsError) as e:
-        logging.getLogger(__name__).debug("set-up error", exc_info=True)
+    except (TrainerSetupError, TrainingAbortedError, FileExistsError) as e:
+        logging.getLogger(__name__).debug("set-up error or aborted run", exc_info=True)
         print(f"error: {e}", file=sys.stderr, flush=True)
         return 2
     return 0

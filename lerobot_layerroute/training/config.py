@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
 
 from .errors import TrainerSetupError
@@ -41,6 +42,9 @@ class TrainerConfig:
     steps_per_run: int = 0
     #: Seed every rank with ``seed + rank`` (the paper); False seeds every rank alike.
     rank_seeding: bool = True
+    #: Seed of the data order (sampler permutation, per-sample draws, workers); None: ``--seed``.
+    #: Fix it to train several model seeds on one data order (ablation studies).
+    data_seed: int | None = None
     #: ``torch.use_deterministic_algorithms(True)`` and deterministic cuDNN.
     deterministic: bool = False
     ddp_find_unused_parameters: bool = True
@@ -49,6 +53,13 @@ class TrainerConfig:
     progress_bar: bool = True
     #: Print the resolved configuration and strategy, then exit (also ``--dry-run``).
     dry_run: bool = False
+    #: Memory of one device (GiB) that a dry run checks the planned per-GPU peak against;
+    #: None: the GPU's own (``torch.cuda.get_device_properties``), no check without a GPU.
+    device_memory_gib: float | None = None
+    #: A step whose batch (after the preprocessor), loss or gradient norm is not finite is
+    #: skipped on every rank (no update; see ``training.nonfinite``); after this many skipped
+    #: steps in a row the run stops with an error (exit status 2), ``checkpoints/last`` intact.
+    max_consecutive_skips: int = 10
 
     def validate(self) -> None:
         if self.strategy not in STRATEGIES:
@@ -71,6 +82,52 @@ class TrainerConfig:
             raise TrainerSetupError(f"trainer.steps_per_run must be >= 0, got {self.steps_per_run}.")
         if self.global_batch_size is not None and self.global_batch_size < 1:
             raise TrainerSetupError(f"trainer.global_batch_size must be >= 1, got {self.global_batch_size}.")
+        if self.device_memory_gib is not None and not self.device_memory_gib > 0:
+            raise TrainerSetupError(
+                f"trainer.device_memory_gib must be a positive number of GiB (or unset), got {self.device_memory_gib}."
+            )
+        if self.max_consecutive_skips < 1:
+            raise TrainerSetupError(
+                f"trainer.max_consecutive_skips must be >= 1 (skipped steps in a row before the run stops), "
+                f"got {self.max_consecutive_skips}."
+            )
+
+
+@dataclass
+class TrainDatasetConfig(DatasetConfig):
+    """LeRobot's ``--dataset.*`` group plus ``--dataset.mixture``.
+
+    Either ``--dataset.repo_id`` (one dataset, exactly as ``lerobot-train``) or
+    ``--dataset.mixture=FILE`` (a multi-source mixture, :mod:`.mixture`); with a mixture,
+    ``--dataset.root`` is the base directory of its sources.
+    """
+
+    repo_id: str | None = None
+    #: A mixture file (YAML: sources with repo_id / root / name / weight / rename_map / episodes).
+    mixture: str | None = None
+
+    def validate(self) -> None:
+        if (self.repo_id is None) == (self.mixture is None):
+            raise TrainerSetupError(
+                "Give exactly one of --dataset.repo_id=ID (one dataset) and --dataset.mixture=FILE "
+                f"(a multi-source mixture); got repo_id={self.repo_id!r}, mixture={self.mixture!r}."
+            )
+        if self.mixture is None:
+            return
+        from pathlib import Path
+
+        path = Path(self.mixture)
+        if not path.is_file():
+            raise TrainerSetupError(f"--dataset.mixture={self.mixture}: no such file.")
+        self.mixture = str(path.resolve())  # a resumed run finds it from any directory
+        unsupported = {
+            "--dataset.streaming=true": self.streaming,
+            "--dataset.eval_split > 0": self.eval_split > 0,
+            "--dataset.episodes (give `episodes:` per source)": self.episodes is not None,
+        }
+        used = [name for name, on in unsupported.items() if on]
+        if used:
+            raise TrainerSetupError(f"--dataset.mixture does not support {', '.join(used)}.")
 
 
 @dataclass
@@ -81,10 +138,17 @@ class TrainConfig(TrainPipelineConfig):
     pass the subclass to ``training.cli.main(config_class=...)``.
     """
 
+    dataset: TrainDatasetConfig
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
 
     def validate(self) -> None:
         self.trainer.validate()
+        if isinstance(self.dataset, TrainDatasetConfig):
+            self.dataset.validate()
+            if self.dataset.mixture is not None and self.rename_map:
+                raise TrainerSetupError(
+                    "--rename_map does not apply to --dataset.mixture; give each source its own rename_map."
+                )
         unsupported = {
             "--reward_model.*": self.reward_model is not None,
             "--peft.*": self.peft is not None,

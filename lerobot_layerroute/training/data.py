@@ -9,7 +9,10 @@
   ``(seed, epoch, frame)``, so they do not depend on which worker or rank loads it, nor on
   a resume.
 * :class:`TrainLoader` is an endless iterator over a rank's batches that counts what it has
-  handed out, so its position can be saved and restored exactly.
+  handed out, so its position can be saved and restored exactly. With a multi-source
+  mixture (:mod:`.mixture`: ``--dataset.mixture``) it also counts every source's frames
+  (all ranks', from the sampler's draws) for ``data/share/<source>``; both are saved in
+  ``training_state/`` and checked on resume.
 """
 
 from __future__ import annotations
@@ -32,8 +35,21 @@ def hub_offline() -> bool:
     return os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in {"1", "true", "yes", "on"}
 
 
+def is_mixture(cfg: TrainConfig) -> bool:
+    return getattr(cfg.dataset, "mixture", None) is not None
+
+
 def check_dataset_available(cfg: TrainConfig) -> None:
-    """Offline, the dataset must already be on disk; say so before anything is built."""
+    """Offline, the dataset must already be on disk; say so before anything is built.
+
+    A mixture's sources are checked always: their metadata is read and their features
+    harmonised, so an unavailable or unmappable source stops the run here.
+    """
+    if is_mixture(cfg):
+        from .mixture import build_mixture_metadata
+
+        build_mixture_metadata(cfg)
+        return
     if not hub_offline():
         return
     from lerobot.datasets import LeRobotDatasetMetadata
@@ -203,6 +219,9 @@ class TrainLoader:
         )
         self.epoch = 0
         self.batch_in_epoch = 0
+        #: Mixture samplers: the source names and the frames drawn from each so far (all ranks).
+        self.source_names: list[str] | None = getattr(sampler, "source_names", None)
+        self.source_seen = [0] * len(self.source_names) if self.source_names is not None else None
 
     @property
     def batches_per_epoch(self) -> int:
@@ -213,20 +232,76 @@ class TrainLoader:
             self.sampler.set_position(self.epoch, self.batch_in_epoch)
             self.generator.manual_seed(worker_generator_seed(self.seed, self.rank, self.epoch))
             for batch in self.loader:
+                if self.source_seen is not None:
+                    counts = self.sampler.source_counts(self.epoch, self.batch_in_epoch)
+                    self.source_seen = [a + b for a, b in zip(self.source_seen, counts, strict=True)]
                 self.batch_in_epoch += 1
                 yield batch
             self.epoch += 1
             self.batch_in_epoch = 0
 
+    def metrics(self) -> dict[str, float]:
+        """``data/share/<source>``: each source's share of the frames seen so far (mixtures only)."""
+        if self.source_seen is None or not sum(self.source_seen):
+            return {}
+        total = sum(self.source_seen)
+        return {
+            f"data/share/{n}": c / total for n, c in zip(self.source_names, self.source_seen, strict=True)
+        }
+
     def state_dict(self) -> dict:
-        return {"epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch}
+        state: dict[str, Any] = {"epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch}
+        if self.source_seen is not None:
+            state["sources"] = {"seen": list(self.source_seen), **self.sampler.fingerprint()}
+        return state
 
     def load_state_dict(self, state: dict) -> None:
+        if self.source_seen is not None:
+            saved = state.get("sources")
+            now = self.sampler.fingerprint()
+            if saved is None or {k: saved.get(k) for k in now} != now:
+                from .errors import ResumeError
+
+                was = None if saved is None else {k: saved.get(k) for k in now}
+                raise ResumeError(
+                    f"Cannot resume this mixture exactly: the checkpoint drew from {was}, the mixture "
+                    f"now is {now}. Resume with the mixture file of the run that wrote it."
+                )
+            self.source_seen = [int(c) for c in saved["seen"]]
         self.epoch = int(state["epoch"])
         self.batch_in_epoch = int(state["batch_in_epoch"])
 
 
+def make_datasets(cfg: TrainConfig) -> tuple[Any, Any]:
+    """``(train, eval)`` datasets: LeRobot's ``make_train_eval_datasets``, or a mixture (no eval split)."""
+    if is_mixture(cfg):
+        from .mixture import build_mixture_dataset
+
+        return build_mixture_dataset(cfg), None
+    from lerobot.datasets.factory import make_train_eval_datasets
+
+    return make_train_eval_datasets(cfg)
+
+
+def data_seed(cfg: TrainConfig) -> int:
+    """The seed of the data order and per-sample draws: ``--trainer.data_seed``, else ``--seed``."""
+    if cfg.trainer.data_seed is not None:
+        return cfg.trainer.data_seed
+    return cfg.seed if cfg.seed is not None else 0
+
+
 def build_sampler(cfg: TrainConfig, dataset: Any, rank: int, world_size: int) -> ShardedEpisodeSampler:
+    if is_mixture(cfg):
+        from .mixture import MixtureSampler
+
+        return MixtureSampler(
+            dataset,
+            batch_size=cfg.batch_size,
+            num_replicas=world_size,
+            rank=rank,
+            seed=data_seed(cfg),
+            drop_n_last_frames=getattr(cfg.policy, "drop_n_last_frames", 0),
+        )
     if cfg.dataset.streaming:
         raise TrainerSetupError(
             "--dataset.streaming=true is not supported by lerobot-layerroute-train (the sampler must "
@@ -238,7 +313,7 @@ def build_sampler(cfg: TrainConfig, dataset: Any, rank: int, world_size: int) ->
         batch_size=cfg.batch_size,
         num_replicas=world_size,
         rank=rank,
-        seed=cfg.seed if cfg.seed is not None else 0,
+        seed=data_seed(cfg),
         episode_indices_to_use=dataset.episodes,
         drop_n_last_frames=getattr(cfg.policy, "drop_n_last_frames", 0),
         absolute_to_relative_idx=dataset.absolute_to_relative_idx,
@@ -253,7 +328,7 @@ def build_loader(
     return TrainLoader(
         dataset,
         sampler,
-        seed=cfg.seed if cfg.seed is not None else 0,
+        seed=data_seed(cfg),
         rank=rank,
         num_workers=cfg.num_workers,
         collate_fn=lerobot_collate_fn if dataset.meta.has_language_columns else None,

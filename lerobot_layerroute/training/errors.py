@@ -1,4 +1,5 @@
-"""Errors the trainer raises before any long work starts (each says what to change)."""
+"""Errors the trainer raises before any long work starts (each says what to change), and the
+ones that stop a run that went bad (:class:`TrainingAbortedError`)."""
 
 from __future__ import annotations
 
@@ -21,3 +22,15 @@ class DatasetUnavailableError(TrainerSetupError):
 
 class UnknownPolicyTypeError(TrainerSetupError):
     """``--policy.type`` names no registered LeRobot policy config."""
+
+
+class TrainingAbortedError(RuntimeError):
+    """Training started but had to stop; ``checkpoints/last`` still holds the last good state.
+
+    The command line reports it like a set-up problem: an ``error:`` line and exit status 2.
+    """
+
+
+class NonFiniteTrainingError(TrainingAbortedError):
+    """Too many optimisation steps in a row were skipped for non-finite batches, losses or
+    gradients (``--trainer.max_consecutive_skips``), or a checkpoint would hold non-finite weights."""

@@ -324,6 +324,11 @@ def resolve_plan(cfg: TrainConfig, env: Mapping[str, str] | None = None) -> Stra
             gradient_clipping=float(ds_clip) if not _is_auto(ds_clip) else clip,
         )
         ds["bf16"] = {**(ds.get("bf16") or {}), "enabled": mixed == "bf16"}
+        if mixed == "bf16" and str(ds["bf16"].get("check_grad_overflow", True)).lower() == "false":
+            raise RecipeError(
+                f"{where} sets bf16.check_grad_overflow=false; the trainer relies on DeepSpeed's overflow "
+                "check to skip steps with non-finite gradients. Remove the key."
+            )
         ds["fp16"] = {**(ds.get("fp16") or {}), "enabled": mixed == "fp16"}
         ds.setdefault("steps_per_print", 10**9)
 

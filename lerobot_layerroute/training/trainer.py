@@ -8,7 +8,9 @@ optimizer, checkpoints, callbacks) and runs::
             schedule -> accelerator.prepare -> resume (weights, optimizer, schedule, RNGs,
             data position)
     loop:   per step, ``gradient_accumulation_steps`` micro-batches of
-            forward -> backward, then clip -> optimizer step -> schedule step -> policy.update()
+            forward -> backward, then clip -> optimizer step -> schedule step -> policy.update();
+            a non-finite batch, loss or gradient norm on any rank skips the step everywhere
+            (:mod:`.nonfinite`), and too many skips in a row stop the run
 
 A policy takes part through LeRobot's policy interface only:
 
@@ -36,8 +38,9 @@ from . import strategy as strategy_lib
 from .callbacks import Callback, CallbackList, default_callbacks
 from .checkpoint import CheckpointManager, read_trainer_state, resolve_resume_checkpoint
 from .config import TrainConfig
-from .data import build_loader, build_sampler, check_dataset_available
-from .errors import ResumeError
+from .data import build_loader, build_sampler, check_dataset_available, data_seed, make_datasets
+from .errors import NonFiniteTrainingError, ResumeError, TrainerSetupError
+from .nonfinite import REASONS, StepHealth, agree, format_sample
 from .optim import build_optimizer, build_scheduler, group_learning_rates
 from .runlog import RunLog
 from .runtime import write_runtime_record
@@ -98,6 +101,9 @@ class Trainer:
         self.loader = None
         self.engine_info: dict[str, Any] = {}
         self.resumed_from: Path | None = None
+        #: Optimisation steps skipped for non-finite data, loss or gradients: in all, and in a row.
+        self.skipped_steps = 0
+        self.consecutive_skips = 0
         #: Where :meth:`log` writes; opened at the end of :meth:`setup` on the main process.
         self.run_log = RunLog()
 
@@ -135,6 +141,9 @@ class Trainer:
             "seed": self.seeds.seed,
             "rank_seeds": self.seeds.per_rank,
             "rank_seeding": self.seeds.rank_seeding,
+            "skipped_steps": self.skipped_steps,
+            "consecutive_skips": self.consecutive_skips,
+            "data_seed": data_seed(self.cfg),
         }
 
     def log(
@@ -200,13 +209,11 @@ class Trainer:
         seed = cfg.seed if cfg.seed is not None else 0
         self.seeds = seed_everything(seed, acc.process_index, acc.num_processes, cfg.trainer.rank_seeding)
 
-        from lerobot.datasets.factory import make_train_eval_datasets
-
         if acc.is_main_process:  # the main process downloads / caches first
-            self.dataset, self.eval_dataset = make_train_eval_datasets(cfg)
+            self.dataset, self.eval_dataset = make_datasets(cfg)
         acc.wait_for_everyone()
         if not acc.is_main_process:
-            self.dataset, self.eval_dataset = make_train_eval_datasets(cfg)
+            self.dataset, self.eval_dataset = make_datasets(cfg)
         sampler = build_sampler(cfg, self.dataset, acc.process_index, acc.num_processes)
         self.loader = build_loader(cfg, self.dataset, sampler, acc.process_index, acc.device)
 
@@ -267,8 +274,9 @@ class Trainer:
                 ("micro_batch_size", plan.micro_batch_size),
                 ("gradient_accumulation_steps", plan.gradient_accumulation_steps),
                 ("strategy", plan.strategy),
+                ("data_seed", data_seed(cfg)),
             )
-            if state.get(name) != now
+            if state.get(name, now) != now
         ]
         if mismatches:
             raise ResumeError(
@@ -290,10 +298,26 @@ class Trainer:
         return make_policy(cfg=self.cfg.policy, ds_meta=self.dataset.meta, rename_map=self.cfg.rename_map)
 
     def _build_processors(self, policy: torch.nn.Module):
-        """LeRobot's processor pipelines, exactly as ``lerobot-train`` builds them."""
+        """LeRobot's processor pipelines, exactly as ``lerobot-train`` builds them.
+
+        A mixture's are always built from the policy config and the mixture's metadata
+        (``dataset_meta``: every source's statistics); the policy's processor factory must
+        then return a normaliser that keeps them per source (a step with ``source_names``).
+        """
         from lerobot.policies import make_pre_post_processors
 
         cfg = self.cfg
+        if getattr(self.dataset, "source_names", None) is not None:
+            pre, post = make_pre_post_processors(
+                policy_cfg=cfg.policy, dataset_stats=self.dataset.meta.stats, dataset_meta=self.dataset.meta
+            )
+            if not any(getattr(step, "source_names", None) for step in pre.steps):
+                raise TrainerSetupError(
+                    f"--dataset.mixture: the processors of policy type {cfg.policy.type} keep one set of "
+                    "statistics; a mixture needs a per-source normaliser (a processor step with "
+                    "`source_names`, built from `dataset_meta.source_stats`)."
+                )
+            return pre, post
         pretrained = cfg.policy.pretrained_path
         kwargs: dict[str, Any] = {}
         if not pretrained or not cfg.resume:
@@ -331,6 +355,8 @@ class Trainer:
 
         self.accelerator.load_state(str(ckpt / TRAINING_STATE_DIR))
         self.step = int(state["step"])
+        self.skipped_steps = int(state.get("skipped_steps", 0))
+        self.consecutive_skips = int(state.get("consecutive_skips", 0))
         self.resumed_from = ckpt
         if self.is_main_process:
             logger.info(
@@ -378,10 +404,23 @@ class Trainer:
         for key in self.dataset.meta.camera_keys:
             if key in batch and isinstance(batch[key], torch.Tensor) and batch[key].dtype == torch.uint8:
                 batch[key] = batch[key].to(dtype=torch.float32) / 255.0
-        return self.preprocessor(batch)
+        out = self.preprocessor(batch)
+        # Keys LeRobot's converters do not carry (a mixture's source_index, action_dim_mask).
+        for key in getattr(self.dataset, "passthrough_keys", ()):
+            if key in batch and key not in out:
+                value = batch[key]
+                out[key] = value.to(self.accelerator.device) if isinstance(value, torch.Tensor) else value
+        return out
 
     def training_step(self, batches: Iterator[dict[str, Any]]) -> dict[str, Any]:
-        """One optimization step over ``gradient_accumulation_steps`` micro-batches."""
+        """One optimization step over ``gradient_accumulation_steps`` micro-batches.
+
+        Bad data never reaches the weights (:mod:`.nonfinite`): a non-finite floating tensor in
+        a preprocessed micro-batch, a non-finite loss or gradient norm, on any rank, skips the
+        whole step on every rank (``metrics["skipped"]``); it is logged, and
+        ``--trainer.max_consecutive_skips`` skipped steps in a row raise
+        :class:`~.errors.NonFiniteTrainingError`.
+        """
         acc, policy, optimizer = self.accelerator, self.policy, self.optimizer
         policy.train()
         start = time.perf_counter()
@@ -389,37 +428,134 @@ class Trainer:
         losses = []
         outputs: Mapping[str, Any] | None = None
         grad_norm = None
+        skipped_on: list[int] = [0] * len(REASONS)
+        health = StepHealth()
+        deepspeed = self.plan.strategy == "deepspeed"
+        source_names = getattr(self.dataset, "source_names", None)
         # The rates this update uses (DeepSpeed steps the schedule inside backward()).
         lrs = group_learning_rates(optimizer.param_groups)
         for micro in range(self.plan.gradient_accumulation_steps):
             t = time.perf_counter()
             raw = next(batches)
             self.callbacks.on_train_batch_start(self, raw, micro)
-            batch = self.preprocess(raw)
+            batch = health.screen(self.preprocess(raw), raw, micro, source_names)  # zeros for NaN/inf
             data_s += time.perf_counter() - t
             with acc.accumulate(policy):
                 with acc.autocast():
                     loss, outputs = policy.forward(batch)
-                acc.backward(loss)
                 losses.append(loss.detach())
+                if deepspeed and acc.sync_gradients and (health.data_bad or health.loss_bad(losses)):
+                    # DeepSpeed steps inside this backward(): a NaN loss makes its overflow check
+                    # (a global gradient norm) skip the update on every rank.
+                    loss = loss * float("nan")
+                acc.backward(loss)
                 if acc.sync_gradients:
                     grad_norm = self._clip_gradients()
-                    optimizer.step()
-                    if self.scheduler is not None:
-                        self.scheduler.step()
+                    skipped_on = self._agree_on_skip(health, losses, grad_norm)
+                    if any(skipped_on):
+                        self._skip_update()
+                    else:
+                        optimizer.step()
+                        if self.scheduler is not None:
+                            self.scheduler.step()
                     optimizer.zero_grad(set_to_none=True)
-        unwrapped = self.unwrapped_policy
-        if callable(getattr(unwrapped, "update", None)):
-            unwrapped.update()
+        skipped = any(skipped_on)
+        if skipped:
+            self._report_skip(health, skipped_on)
+        else:
+            self.consecutive_skips = 0
+            unwrapped = self.unwrapped_policy
+            if callable(getattr(unwrapped, "update", None)):
+                unwrapped.update()
         metrics: dict[str, Any] = {
             "loss": torch.stack(losses).float().mean(),
             "grad_norm": grad_norm,
             "update_s": time.perf_counter() - start - data_s,
             "data_s": data_s,
+            "skipped": skipped,
             **lrs,
             **_outputs_to_metrics(outputs),
         }
         return metrics
+
+    def _agree_on_skip(
+        self, health: StepHealth, losses: Sequence[torch.Tensor], grad_norm: float | None
+    ) -> list[int]:
+        """On how many ranks each reason in :data:`~.nonfinite.REASONS` holds (all ranks agree)."""
+        applied = True
+        wrapped = getattr(self.accelerator, "deepspeed_engine_wrapped", None)
+        if wrapped is not None:
+            applied = bool(wrapped.engine.was_step_applied())
+        local = [health.data_bad, health.loss_bad(losses), health.grad_bad(grad_norm), not applied]
+        counts = agree(self.accelerator, local)
+        if wrapped is not None and applied and any(counts):
+            # Cannot happen while DeepSpeed honours its overflow check (see _skip_update).
+            raise NonFiniteTrainingError(
+                f"step {self.step + 1}: {self._reasons(counts)} but DeepSpeed applied the update; "
+                "enable its overflow check (bf16.check_grad_overflow) so such steps are skipped."
+            )
+        return counts
+
+    def _skip_update(self) -> None:
+        """No optimizer, schedule or EMA step; the caller zeroes the gradients. Under DeepSpeed
+        the engine already skipped (and cleared) inside backward()."""
+        scaler = getattr(self.accelerator, "scaler", None)
+        if scaler is not None and scaler.is_enabled():
+            scaler.update()  # the inf checks of this step's unscale_ lower the scale as usual
+
+    def _reasons(self, counts: Sequence[int]) -> str:
+        world = self.world_size
+        return "; ".join(
+            f"{reason} (on {n} of {world} ranks)" if world > 1 else reason
+            for reason, n in zip(REASONS, counts, strict=True)
+            if n
+        )
+
+    def _report_skip(self, health: StepHealth, counts: Sequence[int]) -> None:
+        """Warn and log a skipped step (collective); raise after too many in a row."""
+        step = self.step + 1
+        self.skipped_steps += 1
+        self.consecutive_skips += 1
+        samples = [{**s, "rank": self.rank} for s in health.bad_samples]
+        keys = list(health.bad_keys)
+        if self.world_size > 1:
+            from accelerate.utils import gather_object
+
+            samples = gather_object(samples)
+            keys = sorted(set(gather_object(keys)))
+        reasons = [reason for reason, n in zip(REASONS, counts, strict=True) if n]
+        limit = self.cfg.trainer.max_consecutive_skips
+        blamed = ", ".join(format_sample(s) for s in samples[:8]) + (" ..." if len(samples) > 8 else "")
+        if self.is_main_process:
+            logger.warning(
+                "step %d skipped, no update: %s%s%s; %d skipped in a row (limit %d), %d in all",
+                step,
+                self._reasons(counts),
+                f"; keys {keys}" if keys else "",
+                f"; samples: {blamed}" if samples else "",
+                self.consecutive_skips,
+                limit,
+                self.skipped_steps,
+            )
+        self.log(
+            {
+                "skipped_steps": self.skipped_steps,
+                "skipped_in_a_row": self.consecutive_skips,
+                "skip_reasons": reasons,
+                "bad_keys": keys,
+                "bad_samples": samples,
+            },
+            step=step,
+        )
+        if self.consecutive_skips >= limit:
+            last = self.checkpoints.last
+            raise NonFiniteTrainingError(
+                f"{self.consecutive_skips} optimisation steps in a row were skipped (steps "
+                f"{step - self.consecutive_skips + 1}-{step}; the last: {self._reasons(counts)}"
+                f"{f'; samples: {blamed}' if samples else ''}). The weights were not updated by any of them; "
+                f"the last checkpoint is {last if last is not None else 'none (no checkpoint was written yet)'}. "
+                "Fix the data (or raise --trainer.max_consecutive_skips) and resume with --resume=true."
+            )
 
     def _clip_gradients(self) -> float | None:
         acc = self.accelerator
@@ -429,6 +565,8 @@ class Trainer:
         elif clip > 0:
             norm = acc.clip_grad_norm_(self.policy.parameters(), clip)
         else:
+            if getattr(acc, "scaler", None) is not None:
+                acc.unscale_gradients()  # read the true norm (and record the scaler's inf checks)
             norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), float("inf"))
         if norm is None:
             return None

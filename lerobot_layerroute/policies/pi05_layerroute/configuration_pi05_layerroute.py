@@ -9,14 +9,19 @@ clip 1.0, 5K linear warmup then constant).
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from typing import Any
 
-from lerobot.configs import PreTrainedConfig
+from lerobot.configs import PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from lerobot_layerroute.policies.common import lookup_preset
 from lerobot_layerroute.policies.lr_schedules import ScaledWarmupConstantSchedulerConfig
+from lerobot_layerroute.policies.observation_transforms import (
+    check_observation_transforms,
+    model_input_features,
+)
 from lerobot_layerroute.routing import RoutingConfig
 
 from .presets import PI05_PRESETS, PI05BackboneSpec
@@ -46,6 +51,22 @@ class PI05LayerRouteConfig(PI05Config):
     compile_denoise_step: bool = False
     #: Camera frames are resized (with padding) to this; None: the preset's size (224 at ``full``).
     image_resolution: tuple[int, int] | None = None
+    #: Evaluation of a multi-source checkpoint (``--dataset.mixture``): the source whose
+    #: statistics normalise observations and un-normalise actions
+    #: (``lerobot-eval --policy.norm_source=NAME``; StarVLA calls this the ``unnorm_key``). A
+    #: checkpoint trained on several sources refuses to run without it; a single-dataset
+    #: checkpoint needs none (see :mod:`lerobot_layerroute.policies.normalization`).
+    norm_source: str | None = None
+    #: Registered processor steps (``ProcessorStepRegistry`` names) the preprocessor applies to
+    #: the observation right after normalisation and before the state is discretised into the
+    #: prompt, in order: e.g. RoboCasa-GR1's ``[layerroute_state_select]`` (the 29 arm, hand and
+    #: waist joints of the 44-value GR1 state; see
+    #: :mod:`lerobot_layerroute.policies.observation_transforms`). Set by the mixture / dataset
+    #: config file (``--policy.observation_transforms``), never by code.
+    observation_transforms: list[str] = field(default_factory=list)
+    #: Constructor arguments of those steps by registry name, e.g.
+    #: ``{"layerroute_state_select": {"slices": [[0, 7], [22, 29], [7, 13], [29, 35], [41, 44]]}}``.
+    observation_transform_args: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     # The paper's pi0.5 schedule (App. "Optimization details", Table 8).
     optimizer_lr: float = 5e-5
@@ -63,6 +84,9 @@ class PI05LayerRouteConfig(PI05Config):
             self.image_resolution = (spec.image_size, spec.image_size)
         self.image_resolution = tuple(self.image_resolution)
         super().__post_init__()
+        check_observation_transforms(
+            self.observation_transforms, self.observation_transform_args, self.normalization_mapping
+        )
         self.routing.with_defaults(spec.vlm_layers, spec.action_memory_layers)
         self.routing.validate_layers(vlm_depth=spec.vlm_depth, action_depth=spec.action_depth)
         unknown = sorted(set(self.optimizer_group_lrs) - set(PARAMETER_GROUPS))
@@ -88,6 +112,13 @@ class PI05LayerRouteConfig(PI05Config):
     def backbone_spec(self) -> PI05BackboneSpec:
         return lookup_preset(PI05_PRESETS, self.preset)
 
+    @property
+    def model_input_features(self) -> dict[str, PolicyFeature]:
+        """``input_features`` after the ``observation_transforms``: what the network receives."""
+        return model_input_features(
+            self.input_features, self.observation_transforms, self.observation_transform_args
+        )
+
     def group_learning_rates(self) -> dict[str, float]:
         """The learning rate of every parameter group: ``optimizer_lr`` unless overridden."""
         return {**dict.fromkeys(PARAMETER_GROUPS, self.optimizer_lr), **self.optimizer_group_lrs}
@@ -100,11 +131,12 @@ class PI05LayerRouteConfig(PI05Config):
                 f"The action dimension {action} is larger than policy.max_action_dim={self.max_action_dim}; "
                 "raise policy.max_action_dim."
             )
-        state = self.input_features[OBS_STATE].shape[0]
+        state = self.model_input_features[OBS_STATE].shape[0]  # after the observation transforms
         if state > self.max_state_dim:
             raise ValueError(
                 f"The state dimension {state} is larger than policy.max_state_dim={self.max_state_dim}; "
-                "raise policy.max_state_dim."
+                "raise policy.max_state_dim (or select the joints the model needs with "
+                "policy.observation_transforms=[layerroute_state_select])."
             )
 
     def get_optimizer_preset(self) -> AdamWConfig:

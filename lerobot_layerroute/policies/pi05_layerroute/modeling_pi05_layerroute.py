@@ -28,7 +28,7 @@ from lerobot.policies.pi_gemma import (
     layernorm_forward,
 )
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot.utils.constants import OBS_IMAGES
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_LANGUAGE_ATTENTION_MASK, OBS_LANGUAGE_TOKENS
 from torch import Tensor, nn
 from transformers.models.auto import CONFIG_MAPPING
 
@@ -38,6 +38,12 @@ from lerobot_layerroute.policies.common import (
     RoutedModel,
     compiled_method,
     pop_hub_kwargs,
+)
+from lerobot_layerroute.policies.normalization import (
+    ACTION_DIM_MASK,
+    absent_camera_ok,
+    padded_cameras,
+    register_norm_source,
 )
 from lerobot_layerroute.policies.weight_loading import load_routed_state_dict
 from lerobot_layerroute.routing import RoutingRecorder
@@ -362,10 +368,11 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
         if pretrained_name_or_path is None:
             raise ValueError("pretrained_name_or_path is required")
         hub_kwargs, local_only = pop_hub_kwargs(kwargs)
+        saved = PreTrainedConfig.from_pretrained(
+            pretrained_name_or_path, local_files_only=local_only, **hub_kwargs
+        )
         if config is None:
-            config = PreTrainedConfig.from_pretrained(
-                pretrained_name_or_path, local_files_only=local_only, **hub_kwargs
-            )
+            config = saved
         if not isinstance(config, PI05LayerRouteConfig):
             config = PI05LayerRouteConfig.from_base_config(config)
         policy = cls(config, **kwargs)
@@ -378,6 +385,8 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
             **hub_kwargs,
         )
         policy.loading_report = report
+        policy.remember_checkpoint_features(saved)
+        register_norm_source(policy, pretrained_name_or_path, **hub_kwargs)  # multi-source checkpoints
         if report["new"]:
             logging.info(
                 "pi05_layerroute: loaded %d base tensors; %d LayerRoute tensors are new (initialised).",
@@ -387,6 +396,15 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
         policy.to(config.device)
         policy.eval()
         return policy
+
+    # -------------------------------------------------------------- inference
+    def select_action(self, batch: dict[str, Tensor]) -> Tensor:
+        self.check_action_features()
+        return super().select_action(batch)
+
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs: Any) -> Tensor:
+        self.check_action_features()
+        return super().predict_action_chunk(batch, **kwargs)
 
     def _fix_keys_quietly(self, state_dict: dict[str, Tensor]) -> dict[str, Tensor]:
         """LeRobot's pi0.5 key fixes, without its per-key "Vision embedding key might need handling"
@@ -410,13 +428,52 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
 
     # ------------------------------------------------------------- inputs
     def _preprocess_images(self, batch: dict[str, Tensor]) -> tuple[list[Tensor], list[Tensor]]:
-        """LeRobot's image preprocessing, but a configured camera missing from the batch is an error."""
+        """LeRobot's image preprocessing, but a configured camera missing from the batch is an error.
+
+        Multi-source batches (``--dataset.mixture``) flag cameras a source lacks with
+        ``<camera>_is_pad``: a flagged camera may be absent (LeRobot's empty-camera padding),
+        and where it is flagged per sample its image is masked exactly as LeRobot masks an
+        absent camera (image -1, ``img_mask`` False).
+        """
         expected = [k for k in self.config.image_features if ".empty_camera_" not in k]
-        missing = [k for k in expected if k not in batch]
+        missing = [k for k in expected if k not in batch and not absent_camera_ok(batch, k)]
         if missing:
             present = sorted(k for k in batch if k.startswith(OBS_IMAGES))
             raise KeyError(
                 f"pi05_layerroute expects camera key(s) {missing} that the batch lacks "
                 f"(cameras present: {present}). Record them, or rename with --rename_map."
             )
-        return super()._preprocess_images(batch)
+        images, img_masks = super()._preprocess_images(batch)
+        present = [k for k in self.config.image_features if k in batch]  # super()'s order
+        for i, key in enumerate(present):
+            pad = padded_cameras(batch, key)
+            if pad is not None:
+                keep = ~pad.to(img_masks[i].device)
+                images[i] = torch.where(
+                    keep[:, None, None, None], images[i], torch.full_like(images[i], -1.0)
+                )
+                img_masks[i] = img_masks[i] & keep
+        return images, img_masks
+
+    # ------------------------------------------------------------- training
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        """LeRobot's pi0.5 loss; with ``action_dim_mask`` (a mixture's padded action dimensions)
+        the masked dimensions add no loss and each sample averages over its own dimensions."""
+        mask = batch.get(ACTION_DIM_MASK)
+        if mask is None:
+            return super().forward(batch, reduction)
+        images, img_masks = self._preprocess_images(batch)
+        tokens, masks = batch[OBS_LANGUAGE_TOKENS], batch[OBS_LANGUAGE_ATTENTION_MASK]
+        actions = self.prepare_action(batch)
+        noise = self.model.sample_noise(actions.shape, actions.device)
+        time = self.model.sample_time(actions.shape[0], actions.device)
+        losses = self.model.forward(images, img_masks, tokens, masks, actions, noise, time)
+        dim = self.config.output_features[ACTION].shape[0]
+        weight = mask[:, :dim].to(device=losses.device, dtype=losses.dtype)[:, None, :]
+        losses = losses[:, :, :dim] * weight  # padded dimensions: zero loss, zero gradient
+        per_sample = losses.sum(dim=(1, 2)) / (weight.sum(dim=(1, 2)) * losses.shape[1]).clamp_min(1)
+        per_dim = losses.sum(dim=(0, 1)) / (weight.sum(dim=(0, 1)) * losses.shape[1]).clamp_min(1)
+        loss_dict = {"loss_per_dim": per_dim.detach().cpu().numpy().tolist()}
+        loss = per_sample if reduction == "none" else per_sample.mean()
+        loss_dict["loss"] = per_sample.mean().item()
+        return loss, loss_dict

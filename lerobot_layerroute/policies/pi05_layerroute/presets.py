@@ -3,7 +3,8 @@
 ``full`` is the paper's backbone (PaliGemma 2B + Gemma 300M expert, App. Table 8);
 ``tiny`` is a random-initialised miniature of the same architecture (same layer types,
 heads and routing layout, small widths and depth) that builds and trains on a CPU in
-seconds without any download.
+seconds without any download; ``small`` is a wider miniature whose training activations
+outweigh its weights (the CPU checks of ``lerobot-layerroute-bench memory``).
 """
 
 from __future__ import annotations
@@ -81,6 +82,17 @@ PI05_PRESETS: dict[str, PI05BackboneSpec] = {
         vision=VisionSpec(hidden_size=32, num_layers=1, num_heads=2, intermediate_size=64, patch_size=14),
         vocab_size=1024,
         image_size=56,
+        vlm_layers=(0, 1, 2, 3, 4, 5),
+        action_memory_layers=(1, 3, 5),
+    ),
+    # Larger than tiny, still CPU-sized: wide enough that a training step's activations
+    # outweigh the weights, gradients and optimizer state (memory-plan checks).
+    "small": PI05BackboneSpec(
+        vlm=GemmaSpec(width=256, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=32),
+        expert=GemmaSpec(width=128, depth=6, mlp_dim=512, num_heads=8, num_kv_heads=1, head_dim=32),
+        vision=VisionSpec(hidden_size=128, num_layers=2, num_heads=4, intermediate_size=512, patch_size=14),
+        vocab_size=1024,
+        image_size=112,
         vlm_layers=(0, 1, 2, 3, 4, 5),
         action_memory_layers=(1, 3, 5),
     ),

@@ -3,7 +3,10 @@
 Same steps and order as ``make_pi05_pre_post_processors`` (rename, batch, relative
 actions, normalize, state discretisation into the prompt, tokenize, device), with the
 tokenizer taken from ``policy.tokenizer_name`` (hub id or local directory) and a
-vocabulary check against the model's embedding table.
+vocabulary check against the model's embedding table. ``policy.observation_transforms``
+(registered steps, e.g. picking RoboCasa-GR1's 29 joints) run between normalisation and the
+state discretisation; the state is not padded (the prompt holds one token per state value),
+only the action target is, to ``max_action_dim``, by the policy.
 """
 
 from __future__ import annotations
@@ -27,6 +30,9 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import OBS_STATE
 
+from ..feature_check import FeatureCheckProcessorStep
+from ..normalization import feature_check_features, mixture_sources, normalization_steps
+from ..observation_transforms import build_observation_transforms
 from .configuration_pi05_layerroute import PI05LayerRouteConfig
 
 
@@ -71,6 +77,7 @@ def make_tokenizer_step(config: PI05LayerRouteConfig) -> TokenizerProcessorStep:
 def make_pi05_layerroute_pre_post_processors(
     config: PI05LayerRouteConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
+    dataset_meta: Any | None = None,
 ) -> tuple[
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
@@ -81,17 +88,27 @@ def make_pi05_layerroute_pre_post_processors(
         action_names=config.action_feature_names,
     )
     steps = make_default_policy_processor_steps(config, dataset_stats)
+    # A training mixture (dataset_meta.source_stats): per-source statistics (policies/normalization.py).
+    normalize, unnormalize = normalization_steps(config, dataset_meta, steps.normalize, steps.unnormalize)
+    if mixture_sources(dataset_meta) and config.use_relative_actions:
+        raise ValueError(
+            "policy.use_relative_actions is not supported with --dataset.mixture (frames are "
+            "normalised per source before the relative-action step would run)."
+        )
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
         steps.add_batch_dim,
+        FeatureCheckProcessorStep.from_features(feature_check_features(config, dataset_meta), config.type),
         relative_step,
-        steps.normalize,  # before the state step: it discretises the normalised state
+        normalize,  # before the state step: it discretises the normalised state
+        # e.g. RoboCasa-GR1's 29 joints out of 44 (policy.observation_transforms)
+        *build_observation_transforms(config.observation_transforms, config.observation_transform_args),
         PI05LayerRoutePrepareStateStep(max_state_dim=config.max_state_dim),
         make_tokenizer_step(config),
         steps.to_device,
     ]
     output_steps: list[ProcessorStep] = [
-        steps.unnormalize,
+        unnormalize,
         AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
         steps.to_cpu,
     ]

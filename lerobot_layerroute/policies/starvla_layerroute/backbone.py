@@ -99,15 +99,15 @@ def tokenizer_ids(processor: Any) -> tuple[dict[str, int], int]:
 def build_vlm(config) -> tuple[nn.Module, Any]:
     """(model, processor) for a ``StarVLALayerRouteConfig``.
 
-    * ``preset=tiny``: a random-initialised Qwen3-VL of the preset's sizes whose token ids
-      and vocabulary come from the local processor (``policy.tokenizer_name``).
+    * ``preset=tiny`` (or ``small``): a random-initialised Qwen3-VL of the preset's sizes whose
+      token ids and vocabulary come from the local processor (``policy.tokenizer_name``).
     * ``preset=full`` with ``load_vlm_weights``: the pretrained ``vlm_name_or_path``.
     * ``preset=full`` without: the architecture of ``vlm_name_or_path`` with random weights
       (a checkpoint supplies them, as in ``from_pretrained``).
     """
     from transformers import AutoConfig, AutoModelForImageTextToText
 
-    if config.preset == "tiny":
+    if config.preset != "full":
         processor = load_processor(config.processor_name)
         ids, vocab = tokenizer_ids(processor)
         model = AutoModelForImageTextToText.from_config(qwen3_vl_config(config.backbone_spec.vlm, ids, vocab))

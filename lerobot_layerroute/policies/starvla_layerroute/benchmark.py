@@ -4,7 +4,8 @@ The same four functions as every policy package (see
 :mod:`lerobot_layerroute.policies.pi05_layerroute.benchmark`). Protocol: the Qwen3-VL text
 decoder over 300 tokens (on ``inputs_embeds``; the vision tower, the same for every
 variant, is reported as ``extra["vision_tower_2x"]`` = 2 x params x patches of two 224x224
-views), then the action DiT with LayerRoute for 4 Euler steps, batch 1.
+views), then the action DiT with LayerRoute for 4 Euler steps, batch 1. Memory planning:
+the same six ``memory_*`` functions too, on an already tokenised batch.
 """
 
 from __future__ import annotations
@@ -19,9 +20,10 @@ from torch import nn
 
 from lerobot_layerroute.routing import RoutingConfig
 
-from .backbone import build_full_size_vlm_on_meta
+from .backbone import QWEN3_VL_TOKEN_IDS, build_full_size_vlm_on_meta, qwen3_vl_config
 from .configuration_starvla_layerroute import StarVLALayerRouteConfig
 from .modeling_starvla_layerroute import StarVLALayerRoutePolicy, StarVLALayerRoutePytorch
+from .presets import QwenVLSpec
 
 VLM_TOKENS = 300
 NUM_STEPS = 4
@@ -103,10 +105,178 @@ def example_batch(policy: StarVLALayerRoutePolicy, device: str) -> dict[str, Any
     batch: dict[str, Any] = {
         key: torch.rand(1, *feature.shape, device=device) for key, feature in config.image_features.items()
     }
-    state = config.input_features.get("observation.state")
+    state = config.model_input_features.get("observation.state")  # what the network receives
     if state is not None:
         batch["observation.state"] = torch.rand(1, *state.shape, device=device)
     batch["task"] = ["pick up the cube"]
     action_dim = config.output_features["action"].shape[0]
     batch["action"] = torch.randn(1, config.chunk_size, action_dim, device=device)
     return batch
+
+
+# ----------------------------------------------------------------- memory planning
+#: Cameras of a memory-planning batch (as :data:`NUM_VIEWS`).
+NUM_CAMERAS = NUM_VIEWS
+#: Text tokens of a memory-planning prompt (chat template + instruction), by preset; each
+#: camera adds its merged image tokens between a vision start and end token.
+PROMPT_TOKENS = {"full": 48, "small": 24, "tiny": 16}
+#: With bfloat16 parameters (DeepSpeed's bf16 cast) the action head gets float32 actions its
+#: first layer does not cast (``ActionEncoder``: "mat1 and mat2 must have the same dtype");
+#: memory planning runs such a step under autocast, which casts them as a fix would.
+MEMORY_HALF_AUTOCAST = True
+#: Caveats of a memory plan, by strategy.
+MEMORY_NOTES = {
+    "zero2": "with bf16 parameters the action head's first layer gets float32 actions it does not cast "
+    "(a DeepSpeed bf16 step fails there today); planned under autocast, as a fix would run it",
+}
+
+
+def _token_ids(spec: QwenVLSpec) -> dict[str, int]:
+    """Qwen3-VL-4B's special-token ids, or the last four ids of a miniature's vocabulary."""
+    if spec.vocab_size > max(QWEN3_VL_TOKEN_IDS.values()):
+        return dict(QWEN3_VL_TOKEN_IDS)
+    return {name: spec.vocab_size - 4 + i for i, name in enumerate(QWEN3_VL_TOKEN_IDS)}
+
+
+def memory_model(
+    preset: str,
+    *,
+    gradient_checkpointing: bool = False,
+    cameras: int = NUM_CAMERAS,
+    dtype: torch.dtype = torch.float32,
+) -> StarVLALayerRoutePytorch:
+    """The routed model of one training step on the current default device (``meta``: no memory).
+
+    The Qwen3-VL of the preset's sizes is built from its config (no processor: the batch
+    comes tokenised, :func:`memory_inputs`); ``gradient_checkpointing`` is the VLM's
+    (transformers' ``gradient_checkpointing_enable``; the DiT has none). ``dtype`` casts the
+    parameters (buffers stay float32, as DeepSpeed casts).
+    """
+    from transformers import AutoModelForImageTextToText
+
+    features = {
+        f"observation.images.camera{i}": PolicyFeature(FeatureType.VISUAL, (3, 224, 224))
+        for i in range(cameras)
+    }
+    config = StarVLALayerRouteConfig(
+        preset=preset,
+        device="cpu",
+        input_features={**features, "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    )
+    spec = config.backbone_spec.vlm
+    vlm = AutoModelForImageTextToText.from_config(qwen3_vl_config(spec, _token_ids(spec)))
+    model = StarVLALayerRoutePytorch(config, vlm=(vlm, None))
+    if gradient_checkpointing:
+        vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    if dtype != torch.float32:
+        for param in model.parameters():
+            param.data = param.data.to(dtype)
+    return model
+
+
+def memory_inputs(
+    model: StarVLALayerRoutePytorch,
+    batch_size: int,
+    cameras: int = NUM_CAMERAS,
+    prompt_tokens: int | None = None,
+) -> dict[str, Any]:
+    """A training batch as CPU tensors: the VLM inputs the processor would give, state and actions.
+
+    Per sample: for every camera a vision start token, its merged image tokens and a vision
+    end token, then ``prompt_tokens`` text tokens; no padding.
+    """
+    from transformers import BatchFeature
+
+    config = model.config
+    spec = config.backbone_spec.vlm
+    ids = _token_ids(spec)
+    grid = config.image_resolution[0] // spec.patch_size
+    merged = (grid // spec.spatial_merge_size) ** 2
+    text = PROMPT_TOKENS[config.preset] if prompt_tokens is None else prompt_tokens
+    generator = torch.Generator().manual_seed(0)
+    view = [ids["vision_start_token_id"], *[ids["image_token_id"]] * merged, ids["vision_end_token_id"]]
+    row = torch.tensor(view * cameras)
+    words = torch.randint(0, min(spec.vocab_size - 4, 1000), (batch_size, text), generator=generator)
+    input_ids = torch.cat([row.expand(batch_size, -1), words], dim=1)
+    patch = 3 * spec.temporal_patch_size * spec.patch_size**2
+    vlm = {
+        "input_ids": input_ids,
+        "attention_mask": torch.ones_like(input_ids),
+        "mm_token_type_ids": (input_ids == ids["image_token_id"]).int(),
+        "pixel_values": torch.rand(batch_size * cameras * grid * grid, patch, generator=generator),
+        "image_grid_thw": torch.tensor([[1, grid, grid]] * (batch_size * cameras)),
+    }
+    return {
+        "vlm": BatchFeature(vlm),
+        "batch_size": batch_size,
+        "cameras": cameras,
+        "state": torch.rand(batch_size, STATE_DIM, generator=generator),
+        "actions": torch.randn(batch_size, config.chunk_size, ACTION_DIM, generator=generator),
+    }
+
+
+def _use_tokenised(model: StarVLALayerRoutePytorch, inputs: dict[str, Any]) -> tuple[list, list[str]]:
+    """Make ``model.vlm.prepare_inputs`` return the tokenised batch (the processor's part, done);
+    returns the (unused) images and instructions to call the model with."""
+    model.vlm.prepare_inputs = lambda images, instructions: inputs["vlm"]
+    return [[] for _ in range(inputs["batch_size"])], [""] * inputs["batch_size"]
+
+
+def memory_loss(model: StarVLALayerRoutePytorch, inputs: dict[str, Any]) -> torch.Tensor:
+    """One training forward through ``model(...)`` (with the tokenised batch): the mean loss."""
+    images, instructions = _use_tokenised(model, inputs)
+    try:
+        losses = model(images, instructions, inputs["state"], inputs["actions"])
+    finally:
+        del model.vlm.prepare_inputs
+    return losses.mean(dim=(1, 2)).mean()
+
+
+def memory_inference(
+    model: StarVLALayerRoutePytorch, inputs: dict[str, Any]
+) -> dict[str, list[torch.Tensor]]:
+    """The per-observation inference caches of ``encode_context``, by kind (call under ``no_grad``).
+
+    The VLM runs without a KV cache (the DiT reads its hidden states).
+    """
+    images, instructions = _use_tokenised(model, inputs)
+    try:
+        context = model.encode_context(images, instructions, inference=True)
+    finally:
+        del model.vlm.prepare_inputs
+    plans = [t for plan in context.plans.values() for t in (plan.alpha, plan.matrix, plan.offset)]
+    return {
+        "kv_cache": [],
+        "vlm_states": list(context.states.values()),
+        "router_candidates": [t for t in (context.stacked, context.pooled) if t is not None],
+        "router_keys": [*context.keys.values(), *(t for t in plans if t is not None)],
+        "mixtures": list(context.mixtures.values()),
+        "masks": [context.mask],
+    }
+
+
+def memory_settings(config: StarVLALayerRouteConfig) -> dict[str, Any]:
+    """What a training config fixes of a memory plan: the preset and the cameras (None: not known
+    before the dataset is read); the policy has no gradient-checkpointing flag."""
+    return {
+        "preset": config.preset,
+        "gradient_checkpointing": False,
+        "cameras": len(config.image_features) or None,
+        "prompt_tokens": None,
+    }
+
+
+def memory_param_groups(model: StarVLALayerRoutePytorch) -> list[list[nn.Parameter]]:
+    """The optimizer's parameter groups in ``get_optim_params`` order: vlm, action, routing."""
+    groups: dict[str, list[nn.Parameter]] = {"vlm": [], "action": [], "routing": []}
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        if name.startswith("vlm."):
+            groups["vlm"].append(param)
+        elif name.startswith("layerroute."):
+            groups["routing"].append(param)
+        else:
+            groups["action"].append(param)
+    return [group for group in groups.values() if group]

@@ -9,13 +9,18 @@ VLM lr 2.5e-5, action + routing lr 1e-4, 5K warmup then cosine decay to 1e-7.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
-from lerobot.configs import FeatureType, NormalizationMode, PreTrainedConfig
+from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTrainedConfig
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION
 
 from lerobot_layerroute.policies.common import lookup_preset
 from lerobot_layerroute.policies.lr_schedules import ScaledWarmupCosineSchedulerConfig
+from lerobot_layerroute.policies.observation_transforms import (
+    check_observation_transforms,
+    model_input_features,
+)
 from lerobot_layerroute.routing import RoutingConfig
 
 from .presets import STARVLA_PRESETS, StarVLABackboneSpec
@@ -56,6 +61,19 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
     repeated_diffusion_steps: int = 2
     #: DiT width; None follows the VLM width (QwenPI), otherwise the VLM states are projected.
     dit_width: int | None = None
+    #: Width of the action head's action vector: a narrower dataset action is zero-padded to it
+    #: and its padded dimensions add no loss; predictions are cut back to the dataset's size.
+    #: None: the dataset's action size (a mixture sets it to its padded action size).
+    max_action_dim: int | None = None
+    #: Largest state a mixture pads its sources' states to where they differ; None: the
+    #: largest source's (a mixture sets it).
+    max_state_dim: int | None = None
+    #: Evaluation of a multi-source checkpoint (``--dataset.mixture``): the source whose
+    #: statistics normalise observations and un-normalise actions
+    #: (``lerobot-eval --policy.norm_source=NAME``; StarVLA calls this the ``unnorm_key``). A
+    #: checkpoint trained on several sources refuses to run without it; a single-dataset
+    #: checkpoint needs none (see :mod:`lerobot_layerroute.policies.normalization`).
+    norm_source: str | None = None
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -64,6 +82,15 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.MIN_MAX,
         }
     )
+    #: Registered processor steps (``ProcessorStepRegistry`` names) the preprocessor applies to
+    #: the observation right after normalisation, in order: e.g. RoboCasa-GR1's
+    #: ``[layerroute_state_select, layerroute_joint_sincos]`` (29 joints -> 58 sines/cosines; see
+    #: :mod:`lerobot_layerroute.policies.observation_transforms`). Set by the mixture / dataset
+    #: config file (``--policy.observation_transforms``), never by code.
+    observation_transforms: list[str] = field(default_factory=list)
+    #: Constructor arguments of those steps by registry name, e.g.
+    #: ``{"layerroute_joint_sincos": {"groups": [7, 7, 6, 6, 3]}}``.
+    observation_transform_args: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     #: Learning rates by parameter group (``vlm``, ``action``, ``routing``); groups not named
     #: keep the paper's (:data:`DEFAULT_GROUP_LRS`), e.g. ``{"routing": 3e-4}``.
@@ -99,6 +126,9 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
                 f"policy.optimizer_group_lrs has unknown group(s) {unknown}; the groups are "
                 f"{list(PARAMETER_GROUPS)}."
             )
+        check_observation_transforms(
+            self.observation_transforms, self.observation_transform_args, self.normalization_mapping
+        )
         self.routing.with_defaults(spec.vlm_layers, spec.action_memory_layers)
         # The VLM depth is checked when the VLM is built (any VLM id may be configured).
         self.routing.validate_layers(vlm_depth=None, action_depth=spec.action_depth)
@@ -120,6 +150,13 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
         return {**DEFAULT_GROUP_LRS, **self.optimizer_group_lrs}
 
     @property
+    def model_input_features(self) -> dict[str, PolicyFeature]:
+        """``input_features`` after the ``observation_transforms``: what the network receives."""
+        return model_input_features(
+            self.input_features, self.observation_transforms, self.observation_transform_args
+        )
+
+    @property
     def processor_name(self) -> str:
         return self.vlm_name_or_path if self.tokenizer_name is None else self.tokenizer_name
 
@@ -130,6 +167,12 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
             raise ValueError("starvla_layerroute needs an 'action' output feature.")
         if self.output_features[ACTION].type is not FeatureType.ACTION:
             raise ValueError("The 'action' feature must be of type ACTION.")
+        action = self.output_features[ACTION].shape[0]
+        if self.max_action_dim is not None and action > self.max_action_dim:
+            raise ValueError(
+                f"The action dimension {action} is larger than policy.max_action_dim={self.max_action_dim}; "
+                "raise policy.max_action_dim (or leave it unset)."
+            )
 
     def get_optimizer_preset(self) -> AdamWConfig:
         return AdamWConfig(

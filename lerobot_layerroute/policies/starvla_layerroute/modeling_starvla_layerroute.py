@@ -27,6 +27,12 @@ from lerobot_layerroute.policies.common import (
     compiled_method,
     pop_hub_kwargs,
 )
+from lerobot_layerroute.policies.normalization import (
+    ACTION_DIM_MASK,
+    absent_camera_ok,
+    padded_cameras,
+    register_norm_source,
+)
 from lerobot_layerroute.policies.weight_loading import load_routed_state_dict
 from lerobot_layerroute.routing import RoutingRecorder
 
@@ -62,8 +68,8 @@ class StarVLALayerRoutePytorch(RoutedModel, nn.Module):
         self.vlm_proj = nn.Linear(vlm_width, width) if width != vlm_width else None
         self.layerroute = StarVLALayerRoute(config.routing, spec.num_blocks, width, width, vlm_depth)
         self.vlm = VLMHiddenStateCache(model, processor, self.layerroute.vlm_layers)
-        action_dim = config.output_features[ACTION].shape[0]
-        state = config.input_features.get(OBS_STATE)
+        action_dim = config.max_action_dim or config.output_features[ACTION].shape[0]
+        state = config.model_input_features.get(OBS_STATE)  # after the observation transforms
         dit = DiTSpec.from_backbone(spec, width)
         self.head = StarVLAActionHead(dit, action_dim, state.shape[0] if state is not None else None)
         # CPU parameters: the distribution is sampled on the CPU (also when built on ``meta``).
@@ -104,8 +110,11 @@ class StarVLALayerRoutePytorch(RoutedModel, nn.Module):
         u = self.time_dist.sample((batch,)).to(device)
         return self.config.time_scale * (1 - u)
 
-    def forward(self, images, instructions, state, actions, action_is_pad=None) -> Tensor:
-        """Per-element flow-matching loss [R*B, H, A] (R = repeated_diffusion_steps)."""
+    def forward(
+        self, images, instructions, state, actions, action_is_pad=None, action_dim_mask=None
+    ) -> Tensor:
+        """Per-element flow-matching loss [R*B, H, A] (R = repeated_diffusion_steps); zero on padded
+        steps (``action_is_pad`` [B, H]) and padded action dimensions (``action_dim_mask`` [B, A])."""
         context = self.encode_context(images, instructions)
         repeats = self.config.repeated_diffusion_steps
         if repeats > 1:
@@ -120,6 +129,8 @@ class StarVLALayerRoutePytorch(RoutedModel, nn.Module):
         if action_is_pad is not None:
             keep = ~action_is_pad.repeat(repeats, 1) if repeats > 1 else ~action_is_pad
             loss = loss * keep[..., None]
+        if action_dim_mask is not None:
+            loss = loss * action_dim_mask.to(loss.dtype).repeat(repeats, 1)[:, None, :]
         return loss
 
     @torch.no_grad()
@@ -177,22 +188,32 @@ class StarVLALayerRoutePolicy(LayerRoutePolicy, PreTrainedPolicy):
 
     # ------------------------------------------------------------------ inputs
     def _inputs(self, batch: dict[str, Any]) -> tuple[list[list[Tensor]], list[str], Tensor | None]:
-        missing = [k for k in self.config.image_features if k not in batch]
+        """Per sample its camera views (views flagged ``<camera>_is_pad``, a source without that
+        camera, are left out), the instructions and the state."""
+        missing = [k for k in self.config.image_features if k not in batch and not absent_camera_ok(batch, k)]
         if missing:
             present = sorted(k for k in batch if k.startswith("observation.image"))
             raise KeyError(
                 f"starvla_layerroute expects camera key(s) {missing} that the batch lacks "
                 f"(cameras present: {present})."
             )
-        views = []
+        views, pads = [], []
         for key in self.config.image_features:
+            if key not in batch:
+                continue  # flagged absent for every sample
             img = batch[key]
             if img.ndim != 4 or img.shape[1] != 3:
                 raise ValueError(f"{key} must be a [B, 3, H, W] image batch, got shape {tuple(img.shape)}.")
             if tuple(img.shape[-2:]) != tuple(self.config.image_resolution):
                 img = F.interpolate(img.float(), size=self.config.image_resolution, mode="bilinear")
             views.append(img)
-        images = [[v[i] for v in views] for i in range(views[0].shape[0])]
+            pads.append(padded_cameras(batch, key))
+        if not views:
+            raise KeyError("starvla_layerroute needs at least one camera view in the batch.")
+        images = [
+            [v[i] for v, pad in zip(views, pads, strict=True) if pad is None or not bool(pad[i])]
+            for i in range(views[0].shape[0])
+        ]
         tasks = batch.get("task")
         if tasks is None:
             raise KeyError("starvla_layerroute needs the task instruction 'task' in the batch.")
@@ -212,17 +233,32 @@ class StarVLALayerRoutePolicy(LayerRoutePolicy, PreTrainedPolicy):
             raise ValueError(
                 f"Batch actions have dimension {actions.shape[-1]}, the policy expects {expected}."
             )
-        losses = self.model(images, tasks, state, actions, batch.get("action_is_pad"))
-        per_sample = losses.mean(dim=(1, 2))
+        # Padded action dimensions add no loss: a mixture's per-source mask, and the head's
+        # width beyond the dataset's action (policy.max_action_dim).
+        mask = batch.get(ACTION_DIM_MASK)
+        width = self.model.head.action_dim
+        if mask is not None or width > expected:
+            if mask is None:
+                mask = torch.ones(actions.shape[0], expected, dtype=torch.bool, device=actions.device)
+            mask = F.pad(mask.bool(), (0, width - expected))
+            actions = F.pad(actions, (0, width - expected))
+        losses = self.model(images, tasks, state, actions, batch.get("action_is_pad"), mask)
+        if mask is None:
+            per_sample = losses.mean(dim=(1, 2))
+        else:  # the mean over each sample's own action dimensions
+            valid = mask.to(losses.dtype).sum(-1).repeat(losses.shape[0] // mask.shape[0]).clamp_min(1)
+            per_sample = losses.sum(dim=2).mean(dim=1) / valid
         loss = per_sample if reduction == "none" else per_sample.mean()
         return loss, {"loss": per_sample.mean().item()}
 
     # -------------------------------------------------------------- inference
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Any], noise: Tensor | None = None) -> Tensor:
+        self.check_action_features()
         self.eval()
         images, tasks, state = self._inputs(batch)
-        return self.model.sample_actions(images, tasks, state, noise=noise)
+        actions = self.model.sample_actions(images, tasks, state, noise=noise)
+        return actions[..., : self.config.output_features[ACTION].shape[0]]  # the head may be wider
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Any]) -> Tensor:
@@ -259,10 +295,11 @@ class StarVLALayerRoutePolicy(LayerRoutePolicy, PreTrainedPolicy):
     ) -> StarVLALayerRoutePolicy:
         """Load a checkpoint; one without LayerRoute weights loads as the base (reported)."""
         hub_kwargs, local_only = pop_hub_kwargs(kwargs)
+        saved = PreTrainedConfig.from_pretrained(
+            pretrained_name_or_path, local_files_only=local_only, **hub_kwargs
+        )
         if config is None:
-            config = PreTrainedConfig.from_pretrained(
-                pretrained_name_or_path, local_files_only=local_only, **hub_kwargs
-            )
+            config = saved
         config.load_vlm_weights = False  # every weight comes from the checkpoint
         policy = cls(config, **kwargs)
         policy.loading_report = load_routed_state_dict(
@@ -272,6 +309,8 @@ class StarVLALayerRoutePolicy(LayerRoutePolicy, PreTrainedPolicy):
             local_files_only=local_only,
             **hub_kwargs,
         )
+        policy.remember_checkpoint_features(saved)
+        register_norm_source(policy, pretrained_name_or_path, **hub_kwargs)  # multi-source checkpoints
         if policy.loading_report["new"]:
             logging.info(
                 "starvla_layerroute: %d LayerRoute tensors are new.", len(policy.loading_report["new"])

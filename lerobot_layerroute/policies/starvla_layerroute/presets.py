@@ -2,7 +2,9 @@
 
 ``full`` is the paper's StarVLA-pi (Qwen3-VL-4B feeding a 36-block action DiT at the VLM
 width, §4.3, App. Table 8); ``tiny`` is a random-initialised miniature Qwen3-VL and DiT of
-the same architecture that builds and trains on a CPU without any download.
+the same architecture that builds and trains on a CPU without any download; ``small`` is a
+wider miniature whose training activations outweigh its weights (the CPU checks of
+``lerobot-layerroute-bench memory``).
 """
 
 from __future__ import annotations
@@ -104,5 +106,29 @@ STARVLA_PRESETS: dict[str, StarVLABackboneSpec] = {
         encoder_hidden=64,
         vlm_layers=(0, 1, 2, 3, 4, 5),
         image_size=64,
+    ),
+    # Wider than tiny, still CPU-sized: a training step's activations outweigh the weights,
+    # gradients and optimizer state (memory-plan checks).
+    "small": StarVLABackboneSpec(
+        vlm=QwenVLSpec(
+            hidden_size=256,
+            num_layers=6,
+            num_heads=4,
+            num_kv_heads=2,
+            head_dim=64,
+            intermediate_size=768,
+            vocab_size=1024,
+            vision_hidden=128,
+            vision_depth=2,
+            vision_heads=4,
+            vision_intermediate=512,
+            deepstack_indexes=(0,),
+        ),
+        num_blocks=6,
+        head_dim=32,
+        num_future_tokens=8,
+        encoder_hidden=256,
+        vlm_layers=(0, 1, 2, 3, 4, 5),
+        image_size=128,
     ),
 }
