@@ -61,7 +61,7 @@ def plan_memory(cfg: TrainConfig, plan: StrategyPlan) -> dict[str, Any] | None:
     (:func:`lerobot_layerroute.bench.memory.plan_training`); None for other policy types and
     for strategies it does not plan (FSDP, ZeRO stages other than 2). Same settings, same plan
     (kept for the process)."""
-    from lerobot_layerroute.bench.memory import REDUCE_BUCKET_SIZE, plan_training
+    from lerobot_layerroute.bench.memory import BREAKDOWN_FIELDS, REDUCE_BUCKET_SIZE, plan_training
     from lerobot_layerroute.bench.policies import SUFFIX, benchmark_module
 
     policy = cfg.policy.type
@@ -90,17 +90,7 @@ def plan_memory(cfg: TrainConfig, plan: StrategyPlan) -> dict[str, Any] | None:
             **planned.to_row(),
             "peak_bytes": planned.peak,
             "required_device_bytes": planned.required_device_bytes,
-            "breakdown_bytes": {
-                name: getattr(planned, name)
-                for name in (
-                    "parameters",
-                    "buffers",
-                    "gradients",
-                    "optimizer",
-                    "activations",
-                    "communication",
-                )
-            },
+            "breakdown_bytes": {name: getattr(planned, name) for name in BREAKDOWN_FIELDS},
         }
     return dict(_PLANS[key])
 

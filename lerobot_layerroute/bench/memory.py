@@ -93,6 +93,10 @@ def required_device_bytes(peak: int) -> int:
     return -(-(peak + RESERVE_BYTES) * 100 // (100 - RESERVE_PERCENT))
 
 
+#: The parts of a training plan's peak, in bytes (``MemoryPlan`` fields).
+BREAKDOWN_FIELDS = ("parameters", "buffers", "gradients", "optimizer", "activations", "communication")
+
+
 @dataclass(frozen=True)
 class MemoryPlan:
     """One training step's per-GPU peak and what it is made of at that moment (bytes)."""
@@ -129,15 +133,7 @@ class MemoryPlan:
     def to_row(self) -> dict[str, Any]:
         """The plan as one JSON row: every field, and the byte counts in GiB as well."""
         row = asdict(self)
-        for name in (
-            "parameters",
-            "buffers",
-            "gradients",
-            "optimizer",
-            "activations",
-            "communication",
-            "peak",
-        ):
+        for name in (*BREAKDOWN_FIELDS, "peak"):
             row[f"{name}_gib"] = round(row[name] / GiB, 3)
         row["required_device_gib"] = round(self.required_device_bytes / GiB, 3)
         return {"kind": "training", **row}

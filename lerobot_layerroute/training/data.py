@@ -70,7 +70,29 @@ def check_dataset_available(cfg: TrainConfig) -> None:
         ) from e
 
 
-class ShardedEpisodeSampler(EpisodeAwareSampler):
+class SamplerPosition:
+    """Where a sampler stands (epoch, first batch), saved and restored for an exact resume."""
+
+    _epoch: int = 0
+    _start_batch: int = 0
+
+    def set_position(self, epoch: int, batch: int) -> None:
+        self._epoch, self._start_batch = epoch, batch
+
+    def state_dict(self) -> dict:
+        return {"epoch": self._epoch, "start_batch": self._start_batch}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.set_position(int(state["epoch"]), int(state["start_batch"]))
+
+    def next_epoch(self) -> tuple[int, int]:
+        """The epoch to iterate and its first batch; the following one starts at batch 0."""
+        epoch, start = self._epoch, self._start_batch
+        self._epoch, self._start_batch = epoch + 1, 0
+        return epoch, start
+
+
+class ShardedEpisodeSampler(SamplerPosition, EpisodeAwareSampler):
     """Seed-only epoch order, sharded across ranks; yields ``(epoch, frame_index)`` pairs."""
 
     def __init__(
@@ -134,18 +156,8 @@ class ShardedEpisodeSampler(EpisodeAwareSampler):
             frames.extend(order[first : first + b])
         return frames
 
-    def set_position(self, epoch: int, batch: int) -> None:
-        self._epoch, self._start_batch = epoch, batch
-
-    def state_dict(self) -> dict:
-        return {"epoch": self._epoch, "start_batch": self._start_batch}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.set_position(int(state["epoch"]), int(state["start_batch"]))
-
     def __iter__(self) -> Iterator[tuple[int, int]]:
-        epoch, start = self._epoch, self._start_batch
-        self._epoch, self._start_batch = epoch + 1, 0
+        epoch, start = self.next_epoch()
         return ((epoch, frame) for frame in self.rank_frames(epoch, start))
 
     def __len__(self) -> int:

@@ -55,6 +55,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from .data import SamplerPosition
 from .errors import DatasetUnavailableError, TrainerSetupError
 from .seeding import derive_seed
 
@@ -739,7 +740,7 @@ def build_mixture_dataset(cfg: TrainConfig) -> MixtureDataset:
 
 
 # --------------------------------------------------------------------------- sampling
-class MixtureSampler:
+class MixtureSampler(SamplerPosition):
     """Weighted source, then uniform frame; global batches sliced by rank; yields ``(epoch, index)``.
 
     The frames of a source are the ones LeRobot's ``EpisodeAwareSampler`` would use (its
@@ -829,18 +830,8 @@ class MixtureSampler:
             "usable_frames": self.usable.tolist(),
         }
 
-    def set_position(self, epoch: int, batch: int) -> None:
-        self._epoch, self._start_batch = epoch, batch
-
-    def state_dict(self) -> dict:
-        return {"epoch": self._epoch, "start_batch": self._start_batch}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.set_position(int(state["epoch"]), int(state["start_batch"]))
-
     def __iter__(self) -> Iterator[tuple[int, int]]:
-        epoch, start = self._epoch, self._start_batch
-        self._epoch, self._start_batch = epoch + 1, 0
+        epoch, start = self.next_epoch()
         for batch in range(start, self.batches_per_epoch):
             for index in self.rank_indices(epoch, batch):
                 yield (epoch, index)
