@@ -15,7 +15,8 @@
 RECIPES_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 
 layerroute_launch() {
-  local recipe="$RECIPES_DIR/$1"
+  local recipe="$1"
+  [[ "$recipe" == /* ]] || recipe="$RECIPES_DIR/$recipe"
   shift
   local -a cmd
   if [[ " $* " == *" --dry-run "* ]]; then
@@ -40,8 +41,20 @@ layerroute_launch() {
 #   SimplerEnv and RoboCasa-GR1 train on multi-source mixtures (recipes/mixtures/*.yaml: equal
 #   source probability, per-source normalisation); DATASET_REPO_ID replaces a mixture with one
 #   dataset, DATASET_MIXTURE with another mixture file, DATASET_ROOT is a mixture's base directory.
-#   Environment: DATASET_REPO_ID, DATASET_MIXTURE, DATASET_ROOT, OUTPUT_ROOT, RECIPE, WANDB_MODE,
-#     PRETRAINED_PATH (pi05 base weights).
+#   The benchmark also fixes the policy's spaces (App. "Cross-benchmark execution"; issues 20, 21):
+#   - SimplerEnv: no state input (--policy.use_state=false), as StarVLA's SimplerEnv models and
+#     its SimplerEnv client (which sends none);
+#   - RoboCasa-GR1: the 29 action dimensions of StarVLA's RoboCasa evaluator, in its order
+#     (left_arm, right_arm, left_hand, right_hand, waist: layerroute_action_select); pi05 sees
+#     the same 29 joints of the 44-value state (layerroute_state_select, discretised into its
+#     prompt), StarVLA their 58 sines and cosines of the raw angles (layerroute_state_select,
+#     layerroute_joint_sincos, STATE IDENTITY) and a 29-wide action head.
+#   Environment: DATASET_REPO_ID, DATASET_MIXTURE, DATASET_ROOT, OUTPUT_ROOT, RECIPE (relative to
+#     recipes/, or an absolute path), WANDB_MODE, PRETRAINED_PATH (pi05 base weights; set and empty:
+#     none, the policy starts from its own initialisation).
+GR1_SLICES='[[0, 7], [22, 29], [7, 13], [29, 35], [41, 44]]'  # GR1_ARMS_WAIST_SLICES (policies/)
+GR1_GROUPS='[7, 7, 6, 6, 3]'                                 # GR1_ARMS_WAIST_GROUPS
+
 paper_run() {
   local benchmark="$1" policy="$2" seed="$3"
   shift 3
@@ -62,12 +75,26 @@ paper_run() {
   case "$policy" in
     pi05_layerroute)
       recipe=accelerate/ddp_8gpu.yaml
-      policy_args=("--policy.pretrained_path=${PRETRAINED_PATH:-lerobot/pi05_base}"
-                   --policy.gradient_checkpointing=true) ;;
+      local base="${PRETRAINED_PATH-lerobot/pi05_base}"
+      policy_args=(${base:+"--policy.pretrained_path=$base"} --policy.gradient_checkpointing=true) ;;
     starvla_layerroute)
       recipe=accelerate/deepspeed_zero2_8gpu.yaml
       policy_args=() ;;
     *) echo "paper_run: unknown policy type '$policy' (pi05_layerroute, starvla_layerroute)" >&2; return 2 ;;
+  esac
+  case "$benchmark:$policy" in
+    simplerenv:*) policy_args+=(--policy.use_state=false) ;;
+    robocasa_gr1:*)
+      policy_args+=('--policy.action_transforms=["layerroute_action_select"]'
+                    "--policy.action_transform_args={\"layerroute_action_select\": {\"slices\": $GR1_SLICES}}") ;;&
+    robocasa_gr1:pi05_layerroute)
+      policy_args+=('--policy.observation_transforms=["layerroute_state_select"]'
+                    "--policy.observation_transform_args={\"layerroute_state_select\": {\"slices\": $GR1_SLICES}}") ;;
+    robocasa_gr1:starvla_layerroute)
+      policy_args+=('--policy.observation_transforms=["layerroute_state_select", "layerroute_joint_sincos"]'
+                    "--policy.observation_transform_args={\"layerroute_state_select\": {\"slices\": $GR1_SLICES}, \"layerroute_joint_sincos\": {\"groups\": $GR1_GROUPS}}"
+                    '--policy.normalization_mapping={"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ACTION": "MIN_MAX"}'
+                    --policy.max_action_dim=29) ;;
   esac
   local run="${benchmark}_${policy}_seed${seed}"
   layerroute_launch "${RECIPE:-$recipe}" \

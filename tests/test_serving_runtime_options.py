@@ -36,21 +36,44 @@ def test_warm_up_runs_inference_and_leaves_answers_unchanged(served):
     np.testing.assert_array_equal(served.infer(observation)["actions"], before)
 
 
-def test_not_ready_until_warm():
-    """Health and WebSocket handshakes answer 503 until the warm-up is done."""
-    policy = SimpleNamespace(max_frame_bytes=lambda: 1 << 20, metadata={})
+def test_not_bound_until_warm():
+    """Nothing listens until the warm-up is done (a refused connection, not a 503 handshake);
+    once bound, /healthz answers OK and other paths go on to the WebSocket handshake."""
+    import asyncio
+    import threading
+    import time
+
+    from lerobot_layerroute.serving import health
+
+    warming, release = threading.Event(), threading.Event()
+
+    def warm_up(iterations: int) -> float:
+        warming.set()
+        release.wait(30)
+        return 1.0
+
+    policy = SimpleNamespace(max_frame_bytes=lambda: 1 << 20, metadata={}, warm_up=warm_up, checkpoint="x")
     server = PolicyServer(policy, port=0, protocol=SimpleNamespace(errors=0), warmup=2)
+    thread = threading.Thread(target=lambda: asyncio.run(server.serve()), daemon=True)
+    thread.start()
+    assert warming.wait(30)
+    time.sleep(0.2)
+    assert server.port is None and not server.ready  # no socket yet
+    release.set()
+    deadline = time.monotonic() + 30
+    while server.port is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert server.ready and health("127.0.0.1", server.port)
 
     class Connection:
         def respond(self, status, body):
             return status, body
 
-    health, other = SimpleNamespace(path="/healthz"), SimpleNamespace(path="/")
-    assert server._health_check(Connection(), health) == (http.HTTPStatus.SERVICE_UNAVAILABLE, "warming up\n")
-    assert server._health_check(Connection(), other)[0] == http.HTTPStatus.SERVICE_UNAVAILABLE
-    server.ready = True
-    assert server._health_check(Connection(), health) == (http.HTTPStatus.OK, "OK\n")
+    health_request, other = SimpleNamespace(path="/healthz"), SimpleNamespace(path="/")
+    assert server._health_check(Connection(), health_request) == (http.HTTPStatus.OK, "OK\n")
     assert server._health_check(Connection(), other) is None  # the handshake goes on
+    server.stop()
+    thread.join(timeout=10)
 
 
 def test_bfloat16_serving_stays_close_to_float32(fetch_reach_checkpoint, served):

@@ -56,12 +56,6 @@ STATE_DIMS = {s[0]: s[5] for s in SOURCES}
 CAMERAS = {s[0]: s[3] for s in SOURCES}
 
 
-@pytest.fixture(autouse=True)
-def _fresh_norm_source_selection(monkeypatch):
-    """``--policy.norm_source`` is recorded per process (as lerobot-eval needs): isolate each test."""
-    monkeypatch.setattr(normalization, "_SELECTED", {})
-
-
 class DrawRecorder(Callback):
     """Every micro-batch's ``(source_index, index)`` pairs, by the step they train."""
 
@@ -382,9 +376,14 @@ def test_a_mixture_checkpoint_without_norm_source_is_refused(runs, tmp_path, mon
         run_lerobot_eval(runs.checkpoint, tmp_path / "none", None, monkeypatch)
     with pytest.raises(NormSourceError, match=r"'zzz' is not a source .*a, b, c"):
         run_lerobot_eval(runs.checkpoint, tmp_path / "zzz", "zzz", monkeypatch)
-    with pytest.raises(NormSourceError, match=r"--norm-source NAME"):
-        ServedPolicy(runs.checkpoint)
-    assert serve.main(["--checkpoint", str(runs.checkpoint), "--port", "0"]) == 2
+    # The server starts without --norm-source (issue 21): each request names its statistics group.
+    served = ServedPolicy(runs.checkpoint)
+    assert served.norm_sources == list(NAMES) and served.norm_source is None
+    with pytest.raises(NormSourceError, match=r"3 sources .*a, b, c.*--norm-source NAME"):
+        served.infer_many([served.example_observation("a")])
+    with pytest.raises(NormSourceError, match=r"'zzz' is not a source .*a, b, c"):
+        served.resolve_norm_source("zzz")
+    assert serve.main(["--checkpoint", str(runs.checkpoint), "--port", "0", "--norm-source", "zzz"]) == 2
 
 
 def test_server_unnormalises_with_the_chosen_norm_source(runs, mixture_datasets):
@@ -501,7 +500,10 @@ def test_paper_run_dry_runs_print_the_papers_mixture(script, sources, tmp_path, 
     assert all(math.isclose(s["probability"], 1 / sources) for s in mixture["sources"])
     names = [s["name"] for s in mixture["sources"]]
     assert len(set(names)) == sources
-    assert mixture["normalization"]["per_source"] is True and mixture["normalization"]["sources"] == names
+    # Statistics keyed as StarVLA keys them (issue 21): by embodiment, not by dataset.
+    groups = ["oxe_bridge", "oxe_rt1"] if sources == 2 else ["gr1"]
+    assert mixture["normalization"]["per_source"] is True and mixture["normalization"]["sources"] == groups
+    assert sorted(n for g in groups for n in mixture["normalization"]["stats_groups"][g]) == sorted(names)
     assert all(s["frames"] == "unavailable offline" for s in mixture["sources"])
     assert report["checks"]["dataset"].startswith("unavailable")
     if sources == 2:
@@ -512,3 +514,5 @@ def test_paper_run_dry_runs_print_the_papers_mixture(script, sources, tmp_path, 
         assert {tuple(s["rename_map"].values()) for s in mixture["sources"]} == {
             ("observation.images.primary",)
         }
+        bridge = next(s for s in mixture["sources"] if s["name"] == "bridge")
+        assert bridge["cameras"] == ["observation.images.image_0"]  # StarVLA's and the paper's one view

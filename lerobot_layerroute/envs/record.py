@@ -187,6 +187,17 @@ def frame_from_observation(observation: dict[str, Any]) -> dict[str, np.ndarray]
     return frame
 
 
+def batch_of_one(observation: Any) -> Any:
+    """A single env's raw observation as a vector env's batch of one (every array gains a leading
+    axis, nested maps included), the shape ``preprocess_observation`` and the env processors expect
+    (LIBERO's ``robot_state`` quaternions are ``(B, 4)``)."""
+    if isinstance(observation, dict):
+        return {key: batch_of_one(value) for key, value in observation.items()}
+    if isinstance(observation, np.ndarray):
+        return observation[None]
+    return observation
+
+
 def choose_image_format(requested: str, frame: dict[str, np.ndarray]) -> str:
     """``video`` or ``image`` for ``requested`` (``auto``: video above :data:`VIDEO_MIN_PIXELS`)."""
     if requested != "auto":
@@ -295,7 +306,7 @@ def _record_task(cfg, env, env_cfg, preprocessor, recorder, rng, task_name) -> T
             action = expert(observation)
             executed = np.clip(action + rng.normal(0.0, cfg.noise, size=action.shape), low, high)
             with torch.no_grad():
-                processed = preprocessor(preprocess_observation(observation))
+                processed = preprocessor(preprocess_observation(batch_of_one(observation)))
             frame = frame_from_observation(processed)
             observation, reward, terminated, truncated, info = env.step(executed.astype(np.float32))
             success = bool(info.get("is_success", False))

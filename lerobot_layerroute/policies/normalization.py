@@ -16,25 +16,31 @@ Each source is (un)normalised by LeRobot's own ``NormalizerProcessorStep`` /
   it through untouched.
 * Evaluation / serving: one source's statistics normalise observations (state padded to the
   policy's size, ``<camera>_is_pad`` flags for cameras that source never had) and
-  un-normalise actions (cut to that source's action size). The source is
-  ``policy.norm_source`` (``lerobot-eval --policy.norm_source=NAME``; StarVLA calls this the
-  ``unnorm_key``), ``lerobot-layerroute-serve --norm-source NAME``, or the step's own
-  ``norm_source`` (``preprocessor_overrides={"layerroute_multi_source_normalizer":
-  {"norm_source": NAME}}``). A checkpoint of several sources refuses to run without one
-  (:class:`NormSourceError` names the choices); a single-dataset checkpoint has LeRobot's
-  steps and runs as before.
+  un-normalise actions (cut to that source's action size). Which source is decided by one
+  function, :func:`choose_norm_source`, from what the caller names (a request's ``unnorm_key``,
+  StarVLA's name for it; a session's; ``lerobot-layerroute-serve --norm-source``;
+  ``policy.norm_source``; the step's own ``norm_source``), else the only source. A checkpoint
+  of several sources refuses to run without one (:class:`NormSourceError` names the choices);
+  a single-dataset checkpoint has LeRobot's steps and runs as before.
 
-``lerobot-eval`` builds the policy (``from_pretrained`` with ``--policy.*``) before it loads
-the processors, and passes the processors nothing of the policy config: the policies'
-``from_pretrained`` therefore records ``norm_source`` for the checkpoint's mixture
-(:func:`register_norm_source`, keyed by the statistics' digest ``mixture_id``), and the
-steps read it when they run.
+The choice belongs to the step instances (and, in the server, to each request: it switches
+its own pipelines' steps with :func:`using_norm_source`), never to module state, so two
+policies of one mixture in one process each use their own (issue 22). ``lerobot-eval``
+builds the policy (``from_pretrained`` with ``--policy.*``) before it loads the processors
+from ``policy.pretrained_path``, and passes them nothing of the policy config: the policies'
+``from_pretrained`` (:func:`bind_norm_source`) therefore points that policy's
+``config.pretrained_path`` at a per-instance view of the checkpoint's two processor files
+whose multi-source steps carry ``norm_source`` (state files are referenced, not copied).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import tempfile
+import weakref
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -62,8 +68,7 @@ NORMALIZER = "layerroute_multi_source_normalizer"
 UNNORMALIZER = "layerroute_multi_source_unnormalizer"
 PREPROCESSOR_FILE = "policy_preprocessor.json"
 
-#: ``mixture_id`` -> the source chosen for evaluation (set by the policies' ``from_pretrained``).
-_SELECTED: dict[str, str] = {}
+POSTPROCESSOR_FILE = "policy_postprocessor.json"
 
 
 class NormSourceError(ValueError):
@@ -87,6 +92,25 @@ def unknown_source_error(name: str, sources: list[str]) -> NormSourceError:
     return NormSourceError(
         f"norm_source={name!r} is not a source of this checkpoint; its sources are: {_choices(sources)}."
     )
+
+
+def choose_norm_source(sources: Sequence[str], *named: str | None) -> str:
+    """The statistics group to use: the first of ``named`` that is not None (most specific
+    first: a request's ``unnorm_key``, the session's, the server's ``--norm-source``, the
+    policy's or step's ``norm_source``), else the only group.
+
+    The one place the choice is made; an unknown name, or no name for several groups, is a
+    :class:`NormSourceError` naming the choices.
+    """
+    sources = list(sources)
+    name = next((n for n in named if n is not None), None)
+    if name is not None:
+        if name not in sources:
+            raise unknown_source_error(name, sources)
+        return name
+    if len(sources) == 1:
+        return sources[0]
+    raise missing_source_error(sources)
 
 
 def camera_pad_key(camera: str) -> str:
@@ -130,7 +154,7 @@ def _norm_map(raw: dict[Any, Any]) -> dict[FeatureType, NormalizationMode]:
 
 
 def mixture_digest(sources: list[str], stats: dict[str, dict[str, dict[str, Any]]]) -> str:
-    """A digest of the source names and their statistics: the key of :func:`register_norm_source`."""
+    """A digest of the source names and their statistics: recorded as the steps' ``mixture_id``."""
     h = hashlib.sha256(json.dumps(sources).encode())
     for name in sources:
         for key in sorted(stats.get(name, {})):
@@ -204,21 +228,14 @@ class _MultiSourceStep(ProcessorStep):
 
     # -- which source --------------------------------------------------------------------
     def select(self, name: str | None) -> None:
-        """Use ``name``'s statistics outside training (None: back to ``policy.norm_source``)."""
-        if name is not None and name not in self.sources:
-            raise unknown_source_error(name, self.sources)
+        """Use ``name``'s statistics outside training (None: no choice; several sources then refuse)."""
+        if name is not None:
+            choose_norm_source(self.sources, name)
         self.norm_source = name
 
     def resolve(self) -> str:
-        """The source whose statistics apply now, or :class:`NormSourceError` naming the choices."""
-        name = self.norm_source or _SELECTED.get(self.mixture_id)
-        if name is not None:
-            if name not in self.sources:
-                raise unknown_source_error(name, self.sources)
-            return name
-        if len(self.sources) == 1:
-            return self.sources[0]
-        raise missing_source_error(self.sources)
+        """The source whose statistics apply now (:func:`choose_norm_source`)."""
+        return choose_norm_source(self.sources, self.norm_source)
 
     # -- state ---------------------------------------------------------------------------
     def state_dict(self) -> dict[str, torch.Tensor]:
@@ -431,6 +448,22 @@ def select_norm_source(name: str | None, *pipelines: Any) -> str | None:
     return steps[0].resolve()
 
 
+@contextlib.contextmanager
+def using_norm_source(name: str | None, *pipelines: Any) -> Iterator[None]:
+    """Within the block, the multi-source steps of ``pipelines`` use ``name`` (checked); restored after.
+
+    A server switches its own pipelines per request (one inference at a time per policy)."""
+    steps = multi_source_steps(*pipelines)
+    previous = [step.norm_source for step in steps]
+    try:
+        for step in steps:
+            step.select(name)
+        yield
+    finally:
+        for step, old in zip(steps, previous, strict=True):
+            step.norm_source = old
+
+
 # ---------------------------------------------------------------------------- policy side
 @dataclass(frozen=True)
 class CheckpointMixture:
@@ -476,13 +509,41 @@ def checkpoint_sources(pretrained: str | Path, **hub: Any) -> CheckpointMixture 
     return None
 
 
-def register_norm_source(policy: Any, pretrained: str | Path, **hub: Any) -> None:
-    """``from_pretrained``'s part: record ``policy.config.norm_source`` for the checkpoint's
-    processor steps (and compare the env's action size with that source's).
+def _local_file(pretrained: str | Path, filename: str, **hub: Any) -> Path:
+    path = Path(str(pretrained)) / filename
+    if path.is_file() or Path(str(pretrained)).is_dir():
+        return path
+    from huggingface_hub import hf_hub_download
 
-    An unknown name is an error naming the sources; a name given for a single-dataset
-    checkpoint is an error too. Without a name nothing is recorded: the steps refuse to run
-    (several sources) when they are first used, so training can still resume from the checkpoint.
+    kwargs = {k: v for k, v in hub.items() if k in ("revision", "cache_dir", "token", "force_download")}
+    return Path(hf_hub_download(str(pretrained), filename, **kwargs))
+
+
+def processor_view(pretrained: str | Path, norm_source: str, **hub: Any) -> tempfile.TemporaryDirectory:
+    """A directory holding the checkpoint's two processor files with ``norm_source`` set on
+    their multi-source steps (state files referenced by absolute path): what
+    ``PolicyProcessorPipeline.from_pretrained`` loads for a policy that chose ``norm_source``."""
+    view = tempfile.TemporaryDirectory(prefix="layerroute-norm-source-")
+    for filename in (PREPROCESSOR_FILE, POSTPROCESSOR_FILE):
+        source = _local_file(pretrained, filename, **hub)
+        config = json.loads(source.read_text())
+        for step in config.get("steps", []):
+            if step.get("registry_name") in (NORMALIZER, UNNORMALIZER):
+                step.setdefault("config", {})["norm_source"] = norm_source
+            if step.get("state_file"):
+                step["state_file"] = str(_local_file(pretrained, step["state_file"], **hub).resolve())
+        (Path(view.name) / filename).write_text(json.dumps(config, indent=2))
+    return view
+
+
+def bind_norm_source(policy: Any, pretrained: str | Path, **hub: Any) -> None:
+    """``from_pretrained``'s part for multi-source checkpoints: check ``policy.config.norm_source``
+    (:func:`choose_norm_source`), compare the env's action size with that source's, and point
+    this policy's ``config.pretrained_path`` at a :func:`processor_view` carrying the choice
+    (``lerobot-eval`` loads the processors from there without the policy config).
+
+    A name given for a single-dataset checkpoint is an error. Without a name nothing is bound:
+    the steps refuse to run (several sources) when first used, so training can still resume.
     """
     norm_source = getattr(policy.config, "norm_source", None)
     found = checkpoint_sources(pretrained, **hub)
@@ -493,17 +554,21 @@ def register_norm_source(policy: Any, pretrained: str | Path, **hub: Any) -> Non
                 "trained on one dataset, or its policy_preprocessor.json is missing); leave norm_source unset."
             )
         return
-    if norm_source is not None and norm_source not in found.sources:
-        raise unknown_source_error(norm_source, found.sources)
+    chosen = None
+    if norm_source is not None or len(found.sources) == 1:
+        chosen = choose_norm_source(found.sources, norm_source)
     if hasattr(policy, "checkpoint_output_features"):  # the env's action size is one source's
-        chosen = norm_source or (found.sources[0] if len(found.sources) == 1 else None)
+        from .action_transforms import model_action_feature  # the source's action as the model predicts it
+
         policy.checkpoint_output_features = (
-            {ACTION: found.action_feature(chosen)} if chosen in found.source_features else None
+            {ACTION: model_action_feature(policy.config, found.action_feature(chosen))}
+            if chosen in found.source_features
+            else None
         )
-    if norm_source is None:  # the latest policy load decides: no choice, the steps refuse
-        _SELECTED.pop(found.mixture_id, None)
-    else:
-        _SELECTED[found.mixture_id] = norm_source
+    if norm_source is not None:
+        view = processor_view(pretrained, norm_source, **hub)
+        policy.config.pretrained_path = Path(view.name)
+        weakref.finalize(policy, view.cleanup)  # the view lives as long as the policy
 
 
 def feature_check_features(config: Any, dataset_meta: Any) -> dict[str, PolicyFeature]:

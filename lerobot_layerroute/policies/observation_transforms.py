@@ -16,16 +16,16 @@ for the two policies:
 Both steps are selected by configuration, never by code: the policy configs of
 ``pi05_layerroute`` and ``starvla_layerroute`` have ``observation_transforms`` (registry
 names, applied in order) and ``observation_transform_args`` (constructor arguments by
-registry name). A mixture / dataset config file sets them, e.g. for StarVLA on RoboCasa-GR1::
+registry name). They are policy flags, set on the command line: a mixture file
+(``--dataset.mixture``) holds data only and cannot carry them. The paper run scripts set them
+(``paper_run`` in ``recipes/launch.sh``), e.g. for StarVLA on RoboCasa-GR1::
 
-    policy:
-      observation_transforms: [layerroute_state_select, layerroute_joint_sincos]
-      observation_transform_args:
-        layerroute_state_select: {slices: [[0, 7], [22, 29], [7, 13], [29, 35], [41, 44]]}
-        layerroute_joint_sincos: {groups: [7, 7, 6, 6, 3]}
-      normalization_mapping: {VISUAL: IDENTITY, STATE: IDENTITY, ACTION: MIN_MAX}
+    --policy.observation_transforms='[layerroute_state_select, layerroute_joint_sincos]'
+    --policy.observation_transform_args='{layerroute_state_select: {slices: [[0, 7], [22, 29],
+        [7, 13], [29, 35], [41, 44]]}, layerroute_joint_sincos: {groups: [7, 7, 6, 6, 3]}}'
+    --policy.normalization_mapping='{VISUAL: IDENTITY, STATE: IDENTITY, ACTION: MIN_MAX}'
 
-(or ``--policy.observation_transforms='[layerroute_joint_sincos]'`` on the command line).
+(``--dry-run`` prints, per mixture source, the state and action sizes that reach the model).
 The processor factories insert the steps right after the normaliser (before pi0.5's
 state-to-prompt step), so they see normalised values; since per-dimension normalisation
 commutes with picking dimensions, selection after normalisation equals normalising the
@@ -197,6 +197,22 @@ class StateSelectProcessorStep(ObservationProcessorStep):
         observation[self.key] = torch.cat([values[..., a:b] for a, b in self.slices], dim=-1)
         return observation
 
+    def inverse(self, selected: torch.Tensor, dim: int | None = None) -> torch.Tensor:
+        """A ``dim``-wide state (default: up to the last slice) holding ``selected`` at its slices
+        and zeros elsewhere (values this step drops), e.g. for a server given the selected joints."""
+        dim = max(b for _, b in self.slices) if dim is None else int(dim)
+        self._check_dim(dim)
+        if selected.shape[-1] != self.width:
+            raise ValueError(
+                f"{STATE_SELECT}.inverse: expected {self.width} values, got {selected.shape[-1]}."
+            )
+        out = selected.new_zeros((*selected.shape[:-1], dim))
+        offset = 0
+        for a, b in self.slices:
+            out[..., a:b] = selected[..., offset : offset + b - a]
+            offset += b - a
+        return out
+
     def get_config(self) -> dict[str, Any]:
         return {"slices": self.slices, "key": self.key}
 
@@ -245,10 +261,17 @@ def check_observation_transforms(
     names: Sequence[str],
     args: Mapping[str, Mapping[str, Any]] | None,
     normalization_mapping: Mapping[str, Any],
+    use_state: bool = True,
 ) -> None:
     """Build the steps once (unknown names and bad arguments fail at config time) and check
-    that steps needing the raw state get it."""
+    that steps needing the raw state get it (and that a policy without state has no state step)."""
     steps = build_observation_transforms(names, args)
+    on_state = [n for n, s in zip(names, steps, strict=True) if getattr(s, "key", None) == OBS_STATE]
+    if on_state and not use_state:
+        raise ValueError(
+            f"policy.observation_transforms {on_state} transform '{OBS_STATE}', but policy.use_state=false "
+            "leaves the state out; drop those steps or set policy.use_state=true."
+        )
     state_mode = normalization_mapping.get("STATE", NormalizationMode.IDENTITY)
     state_mode = str(getattr(state_mode, "value", state_mode)).upper()
     raw = state_mode == NormalizationMode.IDENTITY.value
@@ -259,6 +282,12 @@ def check_observation_transforms(
                 f"RoboCasa-GR1), but policy.normalization_mapping normalises STATE ({state_mode}); set "
                 'STATE to IDENTITY (e.g. {"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ACTION": "MIN_MAX"}).'
             )
+
+
+def without_state(features: Mapping[str, PolicyFeature], use_state: bool) -> dict[str, PolicyFeature]:
+    """``features`` without ``observation.state`` when the policy takes no state (``use_state=False``:
+    StarVLA's SimplerEnv models take none and its SimplerEnv client sends none, issue 21)."""
+    return {k: v for k, v in features.items() if use_state or k != OBS_STATE}
 
 
 def model_input_features(
@@ -285,4 +314,5 @@ __all__ = [
     "joint_sincos",
     "joint_sincos_inverse",
     "model_input_features",
+    "without_state",
 ]

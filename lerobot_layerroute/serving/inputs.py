@@ -23,6 +23,10 @@ import numpy as np
 import torch
 
 RESIZE_MODES = ("pad", "plain")
+#: How a client's state arrives: ``raw`` (as the checkpoint's dataset had it; also the network's own
+#: encoding, recognised by its size) or ``sincos`` (the sine and cosine of every joint the checkpoint
+#: selects, per part: StarVLA's RoboCasa-GR1 ``PolicyWarper``, for a checkpoint that encodes no sines).
+STATE_ENCODINGS = ("raw", "sincos")
 
 
 @dataclass(frozen=True)
@@ -33,15 +37,21 @@ class InputOptions:
         resize: ``"pad"`` (resize-with-pad, openpi / pi0.5) or ``"plain"`` (stretch).
         camera_map: sender key -> checkpoint camera key (``observation.images.*``).
         state_key: the sender's key for the checkpoint's ``observation.state``.
+        state_encoding: one of :data:`STATE_ENCODINGS`.
     """
 
     resize: str = "pad"
     camera_map: Mapping[str, str] = field(default_factory=dict)
     state_key: str | None = None
+    state_encoding: str = "raw"
 
     def __post_init__(self) -> None:
         if self.resize not in RESIZE_MODES:
             raise ValueError(f"resize must be one of {', '.join(RESIZE_MODES)}, got {self.resize!r}")
+        if self.state_encoding not in STATE_ENCODINGS:
+            raise ValueError(
+                f"state encoding must be one of {', '.join(STATE_ENCODINGS)}, got {self.state_encoding!r}"
+            )
 
 
 def parse_camera_map(text: str | None) -> dict[str, str]:

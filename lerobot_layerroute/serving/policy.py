@@ -6,6 +6,19 @@ project ``pi05_layerroute`` and ``starvla_layerroute``) the way ``lerobot-eval``
 each observation against the checkpoint's input features (:class:`MalformedObservationError` names
 the offending key, what was expected and what came), and runs
 ``preprocessor -> predict_action_chunk -> postprocessor``.
+
+A checkpoint trained on a mixture holds every statistics group's statistics (StarVLA's
+``unnorm_key``, e.g. ``oxe_bridge`` / ``oxe_rt1`` / ``gr1``): each request may name its group,
+and observations are checked against that group's own features (its state size and cameras);
+actions come back at its action size. The choice is :func:`~lerobot_layerroute.policies.
+normalization.choose_norm_source`: the request's key, else the session's, else ``--norm-source``
+(the default), else the only group.
+
+A checkpoint whose observation transforms encode the state (``layerroute_joint_sincos``, e.g.
+RoboCasa-GR1's 29 joints -> 58 sines and cosines) also accepts the state already encoded, at
+the size the network receives, as StarVLA's RoboCasa client sends it: it is decoded back to the
+checkpoint's input (the steps' ``inverse``; checked to re-encode to what was sent) so that the
+checkpoint's own pipeline encodes it exactly once.
 """
 
 from __future__ import annotations
@@ -53,9 +66,80 @@ def _stack(batches: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return stacked
 
 
+def _shape(value: Any) -> tuple[int, ...]:
+    try:
+        return tuple(np.shape(value))
+    except (ValueError, TypeError):
+        return ()
+
+
 def _key_list(mapping: Mapping[Any, Any], limit: int = 20) -> str:
     keys = [str(k)[:60] for k in list(mapping)[:limit]]
     return ", ".join(keys) + (f", ... ({len(mapping)} keys)" if len(mapping) > limit else "")
+
+
+STATE_KEY = "observation.state"
+#: A state sent encoded must re-encode to itself within this (sines and cosines of angles).
+ENCODED_STATE_TOLERANCE = 1e-4
+
+
+@dataclass(frozen=True)
+class GroupFeatures:
+    """What one statistics group's observations hold and its actions measure."""
+
+    images: dict[str, tuple[int, ...]]
+    vectors: dict[str, tuple[int, ...]]
+    action_shape: tuple[int, ...]
+
+
+class StateDecoder:
+    """A state at the network's size back to the checkpoint's input, through the inverses of the
+    policy's state transforms (``policy.observation_transforms``, e.g. ``layerroute_joint_sincos``'s
+    ``atan2``). ``encoded_shape`` is that size, or None where the transforms keep the size or
+    one of them has no ``inverse``. ``encoding="sincos"``: the client adds a per-part sine/cosine
+    encoding on top of the checkpoint's own transforms (StarVLA's RoboCasa-GR1 ``PolicyWarper`` in
+    front of a checkpoint that selects raw joints), the parts being the selected slices."""
+
+    def __init__(self, config: Any, encoding: str = "raw") -> None:
+        from lerobot_layerroute.policies.observation_transforms import (
+            JOINT_SINCOS,
+            STATE_SELECT,
+            build_observation_transforms,
+            model_input_features,
+        )
+
+        names = list(getattr(config, "observation_transforms", []) or [])
+        args = {k: dict(v) for k, v in (getattr(config, "observation_transform_args", {}) or {}).items()}
+        if encoding == "sincos" and JOINT_SINCOS not in names:
+            slices = args.get(STATE_SELECT, {}).get("slices")
+            names.append(JOINT_SINCOS)
+            args[JOINT_SINCOS] = {"groups": [int(b) - int(a) for a, b in slices]} if slices else {}
+        self.steps = build_observation_transforms(names, args)
+        state = config.input_features.get(STATE_KEY)
+        model = model_input_features(config.input_features, names, args).get(STATE_KEY) if state else None
+        invertible = bool(self.steps) and all(hasattr(step, "inverse") for step in self.steps)
+        self.encoded_shape = tuple(model.shape) if model is not None and invertible else None
+
+    def accepts(self, shape: tuple[int, ...], raw_shape: tuple[int, ...]) -> bool:
+        return self.encoded_shape is not None and shape == self.encoded_shape != raw_shape
+
+    def decode(self, value: np.ndarray, raw_shape: tuple[int, ...]) -> np.ndarray:
+        encoded = torch.from_numpy(np.asarray(value, dtype=np.float64))
+        raw = encoded
+        for step in reversed(self.steps):
+            raw = step.inverse(raw)
+        raw = torch.nn.functional.pad(raw, (0, int(raw_shape[-1]) - raw.shape[-1]))
+        again = {STATE_KEY: raw.clone()}
+        for step in self.steps:
+            again = step.observation(again)
+        error = float((again[STATE_KEY] - encoded).abs().max())
+        if error > ENCODED_STATE_TOLERANCE:
+            raise MalformedObservationError(
+                f"{STATE_KEY} of shape {tuple(encoded.shape)} is taken as already encoded by the checkpoint's "
+                f"observation transforms (e.g. sines and cosines), but it does not re-encode to itself "
+                f"(max error {error:.3g}); send the raw state of shape {tuple(raw_shape)} instead"
+            )
+        return raw.numpy().astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -83,11 +167,10 @@ class ServedPolicy:
             on CUDA with ``reduce-overhead`` (CUDA graphs).
         inputs: frame resizing and sender key names (:class:`~.inputs.InputOptions`).
         profile: a benchmark's observation/action conventions (:mod:`.profiles`), or None.
-        norm_source: for a checkpoint trained on a mixture (``--dataset.mixture``), the source
-            whose statistics normalise observations and un-normalise actions (required when
-            it has several; default: the config's ``norm_source``). Observations are then
-            checked against that source's own features (its state size and cameras) and
-            actions come back at its action size.
+        norm_source: for a checkpoint trained on a mixture (``--dataset.mixture``), the default
+            statistics group of requests that name none (default: the config's ``norm_source``,
+            else the only group; a checkpoint of several groups starts without one, and its
+            requests must then name theirs).
     """
 
     def __init__(
@@ -133,7 +216,7 @@ class ServedPolicy:
             config.compile_denoise_step = True
             config.compile_mode = "reduce-overhead" if torch.device(device).type == "cuda" else "default"
         self.config = config
-        self.norm_source, source_features = self._choose_norm_source(config, norm_source)
+        self._choose_norm_sources(config, norm_source)
         self.policy = get_policy_class(config.type).from_pretrained(str(self.checkpoint), config=config)
         self.policy.to(device)
         self.policy.eval()
@@ -142,61 +225,92 @@ class ServedPolicy:
             pretrained_path=str(self.checkpoint),
             preprocessor_overrides={"device_processor": {"device": device}},
         )
-        if self.norm_source is not None:
+        if self.norm_source is not None:  # the default group; a request switches it for its own run
             from lerobot_layerroute.policies.normalization import select_norm_source
 
             select_norm_source(self.norm_source, self.preprocessor, self.postprocessor)
         self.seed = seed
-        self.image_features = {
+        images = {
             k: tuple(f.shape)
             for k, f in config.input_features.items()
             if f.type is FeatureType.VISUAL and ".empty_camera_" not in k
         }
-        self.vector_features = {
+        vectors = {
             k: tuple(f.shape) for k, f in config.input_features.items() if f.type is not FeatureType.VISUAL
         }
-        self.action_shape = tuple(config.output_features["action"].shape)
-        if source_features is not None:  # one source of a mixture: its cameras and state size
-            self.image_features = {k: v for k, v in self.image_features.items() if k in source_features}
-            self.vector_features = {
-                k: tuple(source_features[k].shape) for k in self.vector_features if k in source_features
-            }
+        self._groups: dict[str | None, GroupFeatures] = {
+            None: GroupFeatures(images, vectors, tuple(config.output_features["action"].shape))
+        }
+        from lerobot_layerroute.policies.action_transforms import output_action_feature
+
+        for name, own in self._source_features.items():  # each group: its cameras, sizes, action size
+            self._groups[name] = GroupFeatures(
+                {k: v for k, v in images.items() if k in own},
+                {k: tuple(own[k].shape) for k in vectors if k in own},
+                tuple(output_action_feature(config, own["action"]).shape),  # what the postprocessor returns
+            )
+        default = self._groups[self.norm_source]
+        self.image_features, self.vector_features = default.images, default.vectors
+        self.action_shape = default.action_shape
+        self._state_decoder = StateDecoder(config, (inputs or InputOptions()).state_encoding)
         self._set_inputs(inputs or InputOptions(), profile)
 
-    def _choose_norm_source(self, config: Any, norm_source: str | None) -> tuple[str | None, dict | None]:
-        """The mixture source to serve (checked) and its features; ``(None, None)`` for a
-        single-dataset checkpoint. Sets ``config.norm_source`` and the action feature to the source's."""
+    def _choose_norm_sources(self, config: Any, norm_source: str | None) -> None:
+        """The checkpoint's statistics groups (``norm_sources``, empty for one dataset) and the
+        default group (``norm_source``, checked; None when several and none named). The policy
+        itself gets no choice: each request names its own (:meth:`resolve_norm_source`)."""
         from lerobot_layerroute.policies.normalization import (
             NormSourceError,
             checkpoint_sources,
-            missing_source_error,
-            unknown_source_error,
+            choose_norm_source,
         )
 
         mixture = checkpoint_sources(self.checkpoint)
+        named = norm_source or getattr(config, "norm_source", None)
+        if hasattr(config, "norm_source"):
+            config.norm_source = None  # the processors stay unbound; requests choose
         if mixture is None:
             if norm_source is not None:
                 raise NormSourceError(
                     f"--norm-source {norm_source}: {self.checkpoint} was trained on one dataset; its "
                     "statistics need no choice (leave --norm-source out)."
                 )
-            return None, None
-        name = norm_source or getattr(config, "norm_source", None)
-        if name is None:
-            if len(mixture.sources) > 1:
-                raise missing_source_error(mixture.sources)
-            name = mixture.sources[0]
-        if name not in mixture.sources:
-            raise unknown_source_error(name, mixture.sources)
-        if hasattr(config, "norm_source"):
-            config.norm_source = name
-        config.output_features = {**config.output_features, "action": mixture.action_feature(name)}
-        return name, mixture.source_features[name]
+            self.norm_sources, self.norm_source, self._source_features = [], None, {}
+            return
+        self.norm_sources = list(mixture.sources)
+        self._source_features = mixture.source_features
+        self.norm_source = (
+            choose_norm_source(self.norm_sources, named)
+            if named is not None or len(self.norm_sources) == 1
+            else None
+        )
+
+    def resolve_norm_source(self, *named: str | None) -> str | None:
+        """The statistics group of a request: the first of ``named`` given (the request's
+        ``unnorm_key``, the session's), else the default; None for a single-dataset checkpoint
+        (its one set of statistics: names are not checked). :class:`NormSourceError` otherwise."""
+        if not self.norm_sources:
+            return None
+        from lerobot_layerroute.policies.normalization import choose_norm_source
+
+        return choose_norm_source(self.norm_sources, *named, self.norm_source)
+
+    def features(self, norm_source: str | None) -> GroupFeatures:
+        """The features of statistics group ``norm_source`` (a :meth:`resolve_norm_source` result)."""
+        return self._groups[norm_source]
 
     @property
     def camera_keys(self) -> list[str]:
         """The checkpoint's cameras, in configuration order (protocols that send image lists map onto these)."""
         return list(self.image_features)
+
+    @property
+    def encoded_state_dim(self) -> int | None:
+        """The state size the network receives when it differs from the checkpoint's input and
+        is accepted as sent (e.g. 58 sines and cosines of 29 joints); None otherwise."""
+        shape = self._state_decoder.encoded_shape
+        raw = self.vector_features.get(STATE_KEY)
+        return int(np.prod(shape)) if shape is not None and shape != raw else None
 
     @property
     def chunk_size(self) -> int:
@@ -252,6 +366,14 @@ class ServedPolicy:
             "vectors": {k: list(v) for k, v in self.vector_features.items()},
             "action_dim": int(self.action_shape[0]),
             "norm_source": self.norm_source,
+            "norm_sources": {
+                name: {
+                    "images": {k: list(v) for k, v in self._groups[name].images.items()},
+                    "vectors": {k: list(v) for k, v in self._groups[name].vectors.items()},
+                    "action_dim": int(self._groups[name].action_shape[0]),
+                }
+                for name in self.norm_sources
+            },
             "chunk_size": self.chunk_size,
             "n_action_steps": self.n_action_steps,
             "task_keys": list(TASK_KEYS),
@@ -268,8 +390,9 @@ class ServedPolicy:
         return FRAME_MARGIN * (images + vectors + FRAME_OVERHEAD_BYTES)
 
     # -- validation ------------------------------------------------------------------------
-    def validate(self, observation: Any) -> dict[str, Any]:
-        """LeRobot batch of one from an observation message, or :class:`MalformedObservationError`."""
+    def validate(self, observation: Any, norm_source: str | None = None) -> dict[str, Any]:
+        """LeRobot batch of one from an observation message, or :class:`MalformedObservationError`,
+        checked against the features of statistics group ``norm_source`` (default: the server's)."""
         if not isinstance(observation, Mapping):
             raise MalformedObservationError(
                 f"an observation must be a map of feature name -> value, got {describe(observation)}"
@@ -277,7 +400,8 @@ class ServedPolicy:
         if self.profile is not None:
             observation = self.profile.transform_observation(observation, self._profile_context)
         observation = rename_keys(observation, self.inputs, self.state_feature)
-        expected = [*self.image_features, *self.vector_features]
+        group = self.features(norm_source if norm_source is not None else self.norm_source)
+        expected = [*group.images, *group.vectors]
         missing = [k for k in expected if k not in observation]
         task_key = next((k for k in TASK_KEYS if k in observation), None)
         if missing or task_key is None:
@@ -291,10 +415,13 @@ class ServedPolicy:
         if not isinstance(task, str):
             raise MalformedObservationError(f"{task_key} must be a string, got {describe(task)}")
         batch: dict[str, Any] = {"task": [task]}
-        for key, shape in self.image_features.items():
+        for key, shape in group.images.items():
             batch[key] = self._image(key, observation[key], shape)
-        for key, shape in self.vector_features.items():
-            batch[key] = self._vector(key, observation[key], shape)
+        for key, shape in group.vectors.items():
+            value = observation[key]
+            if key == STATE_KEY and self._state_decoder.accepts(_shape(value), shape):
+                value = self._state_decoder.decode(self._vector(key, value, _shape(value))[0].numpy(), shape)
+            batch[key] = self._vector(key, value, shape)
         return batch
 
     def _image(self, key: str, value: Any, shape: tuple[int, ...]) -> torch.Tensor:
@@ -333,11 +460,20 @@ class ServedPolicy:
             self.profile.reset()
 
     @torch.no_grad()
-    def _predict(self, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:
-        """(actions, normalized_actions, model milliseconds) of a validated batch: the
-        postprocessor's output and the policy's own (normalised) output, ``(B, C, A)`` float32."""
+    def _predict(
+        self, batch: dict[str, Any], norm_source: str | None
+    ) -> tuple[np.ndarray, np.ndarray, float]:
+        """(actions, normalized_actions, model milliseconds) of a validated batch of one
+        statistics group: the postprocessor's output and the policy's own (normalised) output,
+        ``(B, C, A)`` float32 (``A``: the group's action size)."""
+        from lerobot_layerroute.policies.normalization import using_norm_source
+
         if self.seed is not None:
             torch.manual_seed(self.seed)
+        with using_norm_source(norm_source, self.preprocessor, self.postprocessor):
+            return self._run(batch)
+
+    def _run(self, batch: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, float]:
         processed = self.preprocessor(batch)
         device = torch.device(self.config.device)
         autocast = (
@@ -352,18 +488,17 @@ class ServedPolicy:
         _synchronize(device)
         model_ms = (time.monotonic() - start) * 1000.0
         actions = self.postprocessor(normalized)
-        return (
-            actions.detach().to("cpu", torch.float32).numpy(),
-            normalized.detach().to("cpu", torch.float32).numpy(),
-            model_ms,
-        )
+        actions = actions.detach().to("cpu", torch.float32).numpy()
+        normalized = normalized.detach().to("cpu", torch.float32).numpy()
+        return actions, normalized[..., : actions.shape[-1]], model_ms
 
-    def example_observation(self) -> dict[str, Any]:
-        """A zero observation in the checkpoint's own features (for the warm-up)."""
+    def example_observation(self, norm_source: str | None = None) -> dict[str, Any]:
+        """A zero observation in the checkpoint's own features, or group ``norm_source``'s (warm-up)."""
+        group = self.features(norm_source if norm_source is not None else self.norm_source)
         observation: dict[str, Any] = {"task": "warm up"}
-        for key, (channels, height, width) in self.image_features.items():
+        for key, (channels, height, width) in group.images.items():
             observation[key] = np.zeros((height, width, channels), dtype=np.uint8)
-        for key, shape in self.vector_features.items():
+        for key, shape in group.vectors.items():
             observation[key] = np.zeros(shape, dtype=np.float32)
         return observation
 
@@ -371,32 +506,67 @@ class ServedPolicy:
         """Run ``iterations`` inferences (compilation, CUDA graphs, allocator); returns their milliseconds."""
         start = time.monotonic()
         for _ in range(iterations):
-            self.infer_many([self.example_observation()])
+            group = self.norm_source or (self.norm_sources[0] if self.norm_sources else None)
+            self.infer_many([self.example_observation(group)], [group])
         self.reset()
         return (time.monotonic() - start) * 1000.0
 
-    def infer_many(self, observations: Sequence[Any]) -> BatchResult:
+    def infer_many(
+        self, observations: Sequence[Any], norm_sources: Sequence[str | None] | None = None
+    ) -> BatchResult:
         """Validate every observation (checkpoint feature names), then one batched inference.
 
-        With ``seed`` set, every observation gets the noise of a request of one (the policy runs
-        once per observation), so answers never depend on how requests were batched; without
-        it the batch runs in one forward.
+        ``norm_sources``: each observation's statistics group (:meth:`resolve_norm_source`
+        results; default: the server's). With ``seed`` set, every observation gets the noise
+        of a request of one (the policy runs once per observation), so answers never depend on
+        how requests were batched; without it each group's observations run in one forward.
         """
         start = time.monotonic()
-        return self.infer_validated([self.validate(observation) for observation in observations], start)
+        groups = self._groups_of(len(observations), norm_sources)
+        batches = [self.validate(o, g) for o, g in zip(observations, groups, strict=True)]
+        return self.infer_validated(batches, start, groups)
 
-    def infer_validated(self, batches: Sequence[dict[str, Any]], start: float | None = None) -> BatchResult:
+    def _groups_of(self, count: int, norm_sources: Sequence[str | None] | None) -> list[str | None]:
+        if norm_sources is None:
+            return [self.resolve_norm_source()] * count
+        if len(norm_sources) != count:
+            raise ValueError(f"{len(norm_sources)} statistics groups for {count} observations")
+        return list(norm_sources)
+
+    def infer_validated(
+        self,
+        batches: Sequence[dict[str, Any]],
+        start: float | None = None,
+        norm_sources: Sequence[str | None] | None = None,
+    ) -> BatchResult:
         """:meth:`infer_many` on observations already :meth:`validate`-d (batches of one);
         ``start`` (``time.monotonic()``) is when their handling began, for ``infer_ms``."""
         if not batches:
             raise MalformedObservationError("a batch needs at least one observation")
         start = time.monotonic() if start is None else start
-        outputs = (
-            [self._predict(b) for b in batches] if self.seed is not None else [self._predict(_stack(batches))]
-        )
-        actions = np.concatenate([a for a, _, _ in outputs])
-        normalized = np.concatenate([n for _, n, _ in outputs])
-        model_ms = sum(ms for _, _, ms in outputs)
+        groups = self._groups_of(len(batches), norm_sources)
+        sizes = {g: self.features(g).action_shape for g in groups}
+        if len(set(sizes.values())) > 1:
+            raise MalformedObservationError(
+                "one request mixes statistics groups of different action sizes ("
+                + ", ".join(f"{g}: {s[0]}" for g, s in sizes.items())
+                + "); send them as separate requests"
+            )
+        if self.seed is not None:  # each observation alone: the noise of a request of one
+            runs = [[i] for i in range(len(batches))]
+        else:  # one forward per statistics group
+            runs = [[i for i, g in enumerate(groups) if g == group] for group in dict.fromkeys(groups)]
+        rows_actions: list[np.ndarray | None] = [None] * len(batches)
+        rows_normalized: list[np.ndarray | None] = [None] * len(batches)
+        model_ms = 0.0
+        for rows in runs:
+            run_actions, run_normalized, ms = self._predict(
+                _stack([batches[i] for i in rows]), groups[rows[0]]
+            )
+            model_ms += ms
+            for k, i in enumerate(rows):
+                rows_actions[i], rows_normalized[i] = run_actions[k], run_normalized[k]
+        actions, normalized = np.stack(rows_actions), np.stack(rows_normalized)
         actions = self.finish_actions(actions)
         return BatchResult(actions, normalized, (time.monotonic() - start) * 1000.0, model_ms)
 

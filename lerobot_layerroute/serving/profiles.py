@@ -1,5 +1,11 @@
 """Benchmark conventions as named profiles (``lerobot-layerroute-serve --profile NAME``).
 
+A profile is for clients that expect the **server** to apply a simulator's conventions (vla-eval's
+benchmarks, openpi-style clients sending raw simulator observations). StarVLA's own evaluator
+clients (SimplerEnv ``ModelClient``, RoboCasa-GR1 ``PolicyWarper``) expect the model's raw,
+un-normalised actions and convert them themselves: serve them without a profile, or the
+conversions are applied twice (issue 21).
+
 A profile is applied inside :class:`~.policy.ServedPolicy`, hence for every protocol: its
 observation transform runs before the key mapping (``--camera-map``/``--state-key``) and
 validation, its action transform after the checkpoint's postprocessor. Options are set with
@@ -24,8 +30,9 @@ already applied the same convention (vla-eval's benchmarks do, see below) gets t
 
 ``simplerenv-widowx`` / ``simplerenv-google``
     SimplerEnv (Li et al., 2024, github.com/simpler-env/SimplerEnv) as its reference policies do
-    (``simpler_env/policies/{rt1,octo}``), as vla-eval's ``vla_eval/benchmarks/simpler`` and the
-    StarVLA SimplerEnv client (github.com/starVLA/starVLA ``examples/SimplerEnv``):
+    (``simpler_env/policies/{rt1,octo}``) and as vla-eval's ``vla_eval/benchmarks/simpler``
+    expects; StarVLA's SimplerEnv client (github.com/starVLA/starVLA ``examples/SimplerEnv``)
+    does the same conversions itself, so it is served without this profile:
 
     * one primary image (vla-eval: ``images["primary"]``; SimplerEnv's
       ``get_image_from_maniskill2_obs_dict``), put on the checkpoint's first camera if no

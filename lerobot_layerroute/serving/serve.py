@@ -5,10 +5,17 @@
     lerobot-layerroute-serve --checkpoint outputs/train/checkpoints/last/pretrained_model \\
         --host 127.0.0.1 --port 8000 --device cpu [--protocol openpi|starvla|vla-eval] \\
         [--profile libero|simplerenv-widowx|simplerenv-google] [--dtype bfloat16] [--compile]
-        [--norm-source NAME]   # a checkpoint trained on a mixture: whose statistics to use
+        [--norm-source NAME]   # a mixture checkpoint: the default statistics group of requests
 
-Prints ``[serve] listening on ws://HOST:PORT`` once the socket is bound (``--port 0`` picks
-a free port) and serves until interrupted (Ctrl-C / SIGTERM).
+StarVLA's own evaluator clients (SimplerEnv ``ModelClient``, RoboCasa-GR1 ``PolicyWarper``)
+take ``--protocol starvla`` and **no** ``--profile``: they convert the raw actions themselves
+and name their statistics group per request (``unnorm_key``). ``--profile simplerenv-*`` is
+for clients that expect the simulator's conventions from the server (vla-eval's SimplerEnv).
+
+Warms up (``--warmup``), then binds and prints ``[serve] listening on ws://HOST:PORT``
+(``--port 0`` picks a free port); until then connections are refused, so clients that retry a
+refused connection (StarVLA's, openpi's) connect once it is ready. Serves until interrupted
+(Ctrl-C / SIGTERM).
 """
 
 from __future__ import annotations
@@ -26,7 +33,7 @@ STARVLA_MAX_EXAMPLES = 16
 
 
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
-    from .inputs import RESIZE_MODES
+    from .inputs import RESIZE_MODES, STATE_ENCODINGS
     from .policy import DTYPES
     from .profiles import profile_names
     from .protocols import protocol_names
@@ -55,7 +62,8 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--warmup",
         type=int,
         default=2,
-        help="inferences run after binding and before serving; /healthz says ready only then (default: 2)",
+        help="inferences run before the port is bound: nothing listens (connections are refused, "
+        "/healthz too) until they are done (default: 2)",
     )
     parser.add_argument(
         "--protocol",
@@ -99,17 +107,28 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         "--state-key", default=None, help="the sender's key for observation.state, e.g. observation/state"
     )
     parser.add_argument(
+        "--state-encoding",
+        choices=STATE_ENCODINGS,
+        default="raw",
+        help="raw (default; the network's own encoding is also recognised by its size) or sincos: the "
+        "client sends the sine and cosine of each joint the checkpoint selects, per part, as StarVLA's "
+        "RoboCasa-GR1 PolicyWarper does (for a pi05_layerroute GR1 checkpoint, which encodes no sines)",
+    )
+    parser.add_argument(
         "--profile",
         choices=profile_names(),
         default=None,
-        help="a benchmark's observation/action conventions (lerobot_layerroute.serving.profiles)",
+        help="a benchmark's observation/action conventions applied by the server, for clients that "
+        "expect them (vla-eval's SimplerEnv: simplerenv-*); not for StarVLA's own evaluators, which "
+        "convert actions themselves (lerobot_layerroute.serving.profiles)",
     )
     parser.add_argument(
         "--norm-source",
         default=None,
         metavar="NAME",
-        help="a checkpoint trained on a mixture (--dataset.mixture): the source whose statistics "
-        "normalise observations and un-normalise actions (required when it has several sources)",
+        help="a checkpoint trained on a mixture (--dataset.mixture): the default statistics group "
+        "(StarVLA's unnorm_key) of requests that name none; without it a checkpoint of several groups "
+        "starts too, and each request names its group (the only group is the default)",
     )
     parser.add_argument(
         "--profile-option",
@@ -132,7 +151,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         inputs = InputOptions(
-            resize=args.resize, camera_map=parse_camera_map(args.camera_map), state_key=args.state_key
+            resize=args.resize,
+            camera_map=parse_camera_map(args.camera_map),
+            state_key=args.state_key,
+            state_encoding=args.state_encoding,
         )
         profile = make_profile(args.profile, parse_profile_options(args.profile_option))
         policy = ServedPolicy(
@@ -148,6 +170,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
+    if args.protocol == "starvla" and profile is not None:
+        logging.getLogger(__name__).warning(
+            "--profile %s converts actions on the server; StarVLA's own evaluator clients convert the raw "
+            "actions again (Euler -> axis-angle, gripper): serve them without --profile",
+            args.profile,
+        )
     if args.protocol == "vla-eval":
         try:
             from .protocols.vla_eval import serve_vla_eval

@@ -37,9 +37,12 @@ with NumPy arrays as in :mod:`.msgpack_numpy`):
    ``"<ExceptionType>: <message>"``) and the connection stays open for the next request.
    openpi's client raises ``RuntimeError`` on a text frame, as it does for its own server.
 
-5. **Health**: ``GET /healthz`` over plain HTTP answers ``200 OK`` with body ``OK`` once the
-   policy is warm (``--warmup`` inferences after binding), ``503`` with ``warming up`` before;
-   connections are refused with ``503`` until then too.
+5. **Readiness**: the server binds its port only once the policy is warm (``--warmup``
+   inferences first), so a client that connects early is refused at the TCP level, what
+   StarVLA's and openpi's clients retry on (an HTTP 503 handshake would end their evaluation),
+   and gets its handshake as soon as the server is ready. ``GET /healthz`` over plain HTTP
+   therefore answers ``200 OK`` with body ``OK`` whenever it is answered at all; before the
+   warm-up ends it is refused like any connection (:func:`~.client.health` reports False).
 
 6. **Limits**: every frame is decoded as hostile input (:class:`~.msgpack_numpy.DecodeLimits`:
    bool/int/float dtypes only, exact shapes, bounded nesting and sizes). A frame larger than
@@ -101,41 +104,45 @@ class PolicyServer:
     def errors(self) -> int:
         return self.protocol.errors
 
-    def handle(self, message: bytes | str) -> bytes | str:
-        """The reply frame to one request frame (runs in the inference thread)."""
+    def handle(self, message: bytes | str, session: dict[str, Any] | None = None) -> bytes | str:
+        """The reply frame to one request frame (runs in the inference thread); ``session`` is
+        the connection's state (e.g. StarVLA's session ``unnorm_key``)."""
         self.requests += 1
-        return self.protocol.handle(message)
+        return self.protocol.handle(message, session)
 
     async def _handler(self, websocket: Any) -> None:
         import websockets
 
         loop = asyncio.get_running_loop()
         logger.info("connection from %s", websocket.remote_address)
+        session: dict[str, Any] = {}
         try:
             greeting = self.protocol.greeting()
             if greeting is not None:
                 await websocket.send(greeting)
             async for message in websocket:
-                reply = await loop.run_in_executor(self._executor, self.handle, message)
+                reply = await loop.run_in_executor(self._executor, self.handle, message, session)
                 await websocket.send(reply)
         except websockets.ConnectionClosed:
             pass
         logger.info("connection from %s closed", websocket.remote_address)
 
     def _health_check(self, connection: Any, request: Any) -> Any:
-        if not self.ready:
-            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE, "warming up\n")
-        if request.path == HEALTH_PATH:
+        if request.path == HEALTH_PATH:  # only reachable once bound, i.e. warm
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         return None
 
     # -- running ---------------------------------------------------------------------------
     async def serve(self, on_ready: Callable[[PolicyServer], None] | None = None) -> None:
-        """Run until :meth:`stop`; ``on_ready`` is called once the socket is bound."""
+        """Warm up, then bind and run until :meth:`stop`; ``on_ready`` is called once bound."""
         from websockets.asyncio.server import serve
 
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
+        if self.warmup > 0:  # before binding: nothing listens until the policy is warm
+            logger.info("warming up (%d inferences)", self.warmup)
+            ms = await self._loop.run_in_executor(self._executor, self.policy.warm_up, self.warmup)
+            logger.info("warm after %.0f ms", ms)
         async with serve(
             self._handler,
             self.host,
@@ -146,10 +153,6 @@ class PolicyServer:
             process_request=self._health_check,
         ) as server:
             self.port = next(iter(server.sockets)).getsockname()[1]
-            if self.warmup > 0:
-                logger.info("warming up (%d inferences)", self.warmup)
-                ms = await self._loop.run_in_executor(self._executor, self.policy.warm_up, self.warmup)
-                logger.info("warm after %.0f ms", ms)
             self.ready = True
             logger.info("serving %s on ws://%s:%d", self.policy.checkpoint, self.host, self.port)
             if on_ready is not None:

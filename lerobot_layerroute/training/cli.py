@@ -12,7 +12,8 @@ directly (one process) or under ``accelerate launch --config_file recipes/...``:
         [--trainer.recipe=recipes/accelerate/ddp_8gpu.yaml] [--dry-run]
 
 ``--dry-run`` prints the resolved configuration, strategy and pre-flight checks as JSON
-and exits; with a tool's ``memory_planner`` also the planned per-GPU peak, and a warning on
+and exits (status 2 when a dataset that is on disk would not train: ``checks.dataset``
+``unmappable`` / ``invalid``); with a tool's ``memory_planner`` also the planned per-GPU peak, and a warning on
 stderr when it does not fit the device (``--trainer.device_memory_gib`` or the GPU's). ``--resume=true --output_dir=RUN`` continues ``RUN/checkpoints/last``
 (``--config_path=<ckpt>/pretrained_model/train_config.json`` names a checkpoint).
 Set-up problems exit with status 2 and a one-line ``error:`` message before anything long runs;
@@ -39,6 +40,8 @@ from .config import TrainConfig
 from .errors import TrainerSetupError, TrainingAbortedError, UnknownPolicyTypeError
 
 DRY_RUN_FLAGS = ("--dry-run", "--dry_run")
+#: Pre-flight outcomes (``checks.dataset``) for which ``--dry-run`` exits with status 2.
+DRY_RUN_REFUSED = ("unmappable:", "invalid:")
 _TRUE = {"1", "true", "yes", "on", ""}
 
 
@@ -136,9 +139,17 @@ def preflight(cfg: TrainConfig) -> dict[str, Any]:
         check_dataset_available(cfg)
         checks["dataset"] = "ok"
     except TrainerSetupError as e:
+        from .errors import DatasetUnavailableError
         from .mixture import MixtureFeatureError
 
-        checks["dataset"] = f"{'unmappable' if isinstance(e, MixtureFeatureError) else 'unavailable'}: {e}"
+        kind = (
+            "unmappable"
+            if isinstance(e, MixtureFeatureError)
+            else "unavailable"
+            if isinstance(e, DatasetUnavailableError)
+            else "invalid"
+        )
+        checks["dataset"] = f"{kind}: {e}"
     if cfg.resume and cfg.checkpoint_path is not None:
         checks["resume_from"] = str(resolve_resume_checkpoint(Path(cfg.checkpoint_path)))
     return checks
@@ -180,7 +191,8 @@ def dry_run_report(cfg: TrainConfig, memory_planner: Callable[..., Any] | None =
         "scheduler": None
         if cfg.scheduler is None
         else {"type": cfg.scheduler.type, **cfg.to_dict()["scheduler"]},
-        # --dataset.mixture: sources, weights, frames, features after renaming, normalisation.
+        # --dataset.mixture: sources, weights, cameras, frames, features after renaming, what
+        # reaches the model per source, statistics groups, normalisation.
         **({"mixture": _describe_mixture(cfg)} if getattr(cfg.dataset, "mixture", None) else {}),
         "checks": preflight(cfg),
         "config": cfg.to_dict(),
@@ -218,7 +230,14 @@ def main(
         args = prepare_resume_args(args)
         cfg = parse_config(args, config_class)
         if dry_run or cfg.trainer.dry_run:
-            print(json.dumps(dry_run_report(cfg, memory_planner), indent=2, default=str))
+            report = dry_run_report(cfg, memory_planner)
+            print(json.dumps(report, indent=2, default=str))
+            # A dataset that is there but would not train (unmappable, invalid) refuses the dry run
+            # too; one only unavailable here (offline, not downloaded) is reported, not refused.
+            problem = str(report["checks"].get("dataset", "ok"))
+            if problem.startswith(DRY_RUN_REFUSED):
+                print(f"error: {problem}", file=sys.stderr, flush=True)
+                return 2
             return 0
         from .trainer import Trainer
 

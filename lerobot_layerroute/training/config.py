@@ -103,7 +103,8 @@ class TrainDatasetConfig(DatasetConfig):
     """
 
     repo_id: str | None = None
-    #: A mixture file (YAML: sources with repo_id / root / name / weight / rename_map / episodes).
+    #: A mixture file (YAML: ``stats_merge`` and sources with repo_id / root / name / weight /
+    #: cameras / rename_map / episodes / task_from / stats_group; :mod:`.mixture`).
     mixture: str | None = None
 
     def validate(self) -> None:

@@ -40,23 +40,36 @@ def is_mixture(cfg: TrainConfig) -> bool:
 
 
 def check_dataset_available(cfg: TrainConfig) -> None:
-    """Offline, the dataset must already be on disk; say so before anything is built.
+    """The pre-flight of the data (training and ``--dry-run``), before anything is built.
 
-    A mixture's sources are checked always: their metadata is read and their features
-    harmonised, so an unavailable or unmappable source stops the run here.
+    A mixture's sources are checked always: their metadata is read, their features harmonised
+    and every source held to :mod:`.dataset_checks` (v3.0 layout, statistics for what the
+    policy normalises, readable data files, existing videos of the kept cameras, non-empty
+    tasks). One ``--dataset.repo_id`` dataset gets the same checks when it is on disk
+    (``--dataset.root`` or the LeRobot cache); offline it must be.
     """
     if is_mixture(cfg):
-        from .mixture import build_mixture_metadata
+        from .mixture import build_mixture_metadata, check_mixture_files
 
-        build_mixture_metadata(cfg)
+        check_mixture_files(cfg, build_mixture_metadata(cfg))
         return
-    if not hub_offline():
-        return
+    from pathlib import Path
+
     from lerobot.datasets import LeRobotDatasetMetadata
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    from . import dataset_checks
 
     repo_id = cfg.dataset.repo_id
+    root = Path(cfg.dataset.root) if cfg.dataset.root else Path(HF_LEROBOT_HOME) / repo_id
+    label = f"Dataset --dataset.repo_id={repo_id} ({root})"
+    if cfg.dataset.root or (root / dataset_checks.INFO_FILE).is_file():
+        dataset_checks.check_format(label, root)
+    local = (root / dataset_checks.INFO_FILE).is_file()
+    if not local and not hub_offline():
+        return  # LeRobot downloads it
     try:
-        LeRobotDatasetMetadata(repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
+        meta = LeRobotDatasetMetadata(repo_id, root=cfg.dataset.root, revision=cfg.dataset.revision)
     except Exception as e:  # LeRobot raises hub errors, FileNotFoundError, ... depending on the case
         where = (
             f"--dataset.root={cfg.dataset.root}"
@@ -68,6 +81,12 @@ def check_dataset_available(cfg: TrainConfig) -> None:
             f"meta/info.json for it) and HF_HUB_OFFLINE=1 forbids downloading it. Point "
             f"--dataset.root at a local copy, or unset HF_HUB_OFFLINE. ({type(e).__name__}: {e})"
         ) from e
+    norm_map = getattr(cfg.policy, "normalization_mapping", None) or {}
+    dataset_checks.check_stats(label, Path(meta.root), meta.stats, meta.features, norm_map)
+    if cfg.dataset.root or hub_offline():  # what LeRobot would not download
+        files = dataset_checks.data_files(label, meta, cfg.dataset.episodes)
+        dataset_checks.check_videos(label, meta, cfg.dataset.episodes, meta.video_keys)
+        dataset_checks.check_tasks(label, meta, files, None)
 
 
 class SamplerPosition:

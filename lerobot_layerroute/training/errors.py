@@ -20,6 +20,16 @@ class DatasetUnavailableError(TrainerSetupError):
     """The dataset is neither local nor downloadable (offline mode)."""
 
 
+class DatasetCheckError(TrainerSetupError):
+    """A dataset's folder fails the pre-flight checks (statistics, data files, tasks); names the
+    source and the file (issue 20)."""
+
+
+class DatasetFormatError(DatasetCheckError):
+    """A dataset folder in a layout this LeRobot cannot read (e.g. v2.0 / v2.1): says which was found
+    and the command that converts it."""
+
+
 class UnknownPolicyTypeError(TrainerSetupError):
     """``--policy.type`` names no registered LeRobot policy config."""
 

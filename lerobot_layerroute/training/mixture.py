@@ -3,33 +3,52 @@
 A mixture file (YAML, parsed by draccus into :class:`MixtureConfig`) lists LeRobot datasets::
 
     name: simplerenv_bridge_rt1
+    stats_merge: min_max                  # how a stats_group merges its sources' statistics
     sources:
       - repo_id: IPEC-COMMUNITY/bridge_orig_lerobot
         name: bridge                      # default: the last part of root, else of repo_id
         weight: 1.0                       # default 1: equal source probability
+        cameras: [observation.images.image_0]   # keep list (source names), before renaming
         rename_map: {observation.images.image_0: observation.images.primary}
+        stats_group: oxe_bridge           # default: the source's name
       - repo_id: IPEC-COMMUNITY/fractal20220817_data_lerobot
         name: fractal
         rename_map: {observation.images.image: observation.images.primary}
         episodes: [0, 1, 2]               # optional episode selection
+        task_from: annotation.human.coarse_action   # optional: an int64 column indexing meta/tasks
 
 ``--dataset.root=DIR`` is then the base directory of the sources: a source without ``root``
 is read from ``DIR/<repo_id>``, a relative ``root`` from ``DIR/<root>`` (without
 ``--dataset.root``: the LeRobot cache / the Hub, and ``root`` as given).
 
+Per source, ``cameras`` keeps only the listed cameras (the source's own names, applied before
+``rename_map``; the others are removed from the LeRobot dataset's features, so they are never
+decoded and never join the mixture's cameras) and ``task_from`` names an int64 annotation
+column whose values index ``meta/tasks``: its text becomes the frame's ``task`` (GR00T's
+``annotation.human.coarse_action``, where ``task_index`` 0 is the empty string). Before
+anything is built, every source passes :mod:`.dataset_checks` (v3.0 layout, the statistics the
+policy's normalisation reads, readable data files, non-empty tasks).
+
+**Statistics groups** (issue 21): the sources of one ``stats_group`` (default: the source's
+name) share statistics, merged by ``stats_merge`` (:mod:`.mixture_stats`, StarVLA's rule by
+default); the checkpoint keys them by group (``--policy.norm_source=GROUP``, StarVLA's
+``unnorm_key``: ``oxe_bridge``, ``oxe_rt1``, ``gr1``). Sampling weights and
+``data/share/<source>`` stay per source.
+
 What the trainer gets (nothing here knows a policy type):
 
 * :class:`MixtureMetadata` (``dataset.meta``): the *harmonised* features (every source's
-  features after its ``rename_map``; state and action padded to one size where sources
-  differ; the union of the cameras), each source's own statistics (``source_stats``) and
-  features (``source_features``). Features that cannot be mapped raise
+  kept features after its ``rename_map``; state and action padded to one size where sources
+  differ; the union of the cameras), each statistics group's statistics (``source_stats``)
+  and features (``source_features``), keyed by ``source_names`` (the groups: the names the
+  policy's normaliser keys statistics by). Features that cannot be mapped raise
   :class:`MixtureFeatureError` (source, key, both shapes) before any model is built.
 * :class:`MixtureDataset`: frame ``i`` of the concatenated sources, renamed, normalised with
-  its **own source's statistics** in the mode of the policy's ``normalization_mapping``
+  its **own group's statistics** in the mode of the policy's ``normalization_mapping``
   (LeRobot's ``NormalizerProcessorStep``, one per source), padded, and tagged. Every item
   carries the batch keys of the mixture contract (read by the policies and by the trainer):
 
-  ``source_index`` (int64)     index of the frame's source in ``source_names``
+  ``source_index`` (int64)     index of the frame's statistics group in ``source_names``
   ``index`` (int64)            the frame's index *within its source* (LeRobot's own key)
   ``action_dim_mask`` (bool)   ``[max_action_dim]``: True on the source's real action dims
   ``<camera>_is_pad`` (bool)   for cameras some source lacks: True where the image is filler
@@ -55,8 +74,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from . import dataset_checks
 from .data import SamplerPosition
-from .errors import DatasetUnavailableError, TrainerSetupError
+from .errors import DatasetCheckError, DatasetUnavailableError, TrainerSetupError
+from .mixture_stats import STATS_MERGE, merge_stats
 from .seeding import derive_seed
 
 if TYPE_CHECKING:
@@ -99,24 +120,36 @@ class MixtureSourceConfig:
     #: Local directory of the dataset; relative: under ``--dataset.root``. Default:
     #: ``--dataset.root/<repo_id>`` when ``--dataset.root`` is given, else the LeRobot cache.
     root: str | None = None
-    #: Name in logs (``data/share/<name>``), checkpoints and ``--policy.norm_source``;
-    #: default: the last part of ``root``, else of ``repo_id``.
+    #: Name in logs (``data/share/<name>``) and errors; default: the last part of ``root``,
+    #: else of ``repo_id``.
     name: str | None = None
     #: Relative sampling weight: the source is drawn with probability weight / sum of weights.
     weight: float = 1.0
+    #: Cameras to keep (the source's own keys, before ``rename_map``); None: all. The others are
+    #: never decoded.
+    cameras: list[str] | None = None
     #: The source's feature names -> the policy's (e.g. its camera onto ``observation.images.primary``).
     rename_map: dict[str, str] = field(default_factory=dict)
     #: Episode indices to train on (None: all).
     episodes: list[int] | None = None
+    #: An int64 column whose values index ``meta/tasks``: the frame's task text (None: ``task_index``).
+    task_from: str | None = None
+    #: The statistics this source is normalised with and the checkpoint keys
+    #: (``--policy.norm_source``): sources of one group share merged statistics. Default: ``name``.
+    stats_group: str | None = None
     revision: str | None = None
 
 
 @dataclass
 class MixtureConfig:
-    """A ``--dataset.mixture`` file: the sources and an optional name."""
+    """A ``--dataset.mixture`` file: the sources, an optional name and the statistics-group merge rule."""
 
     sources: list[MixtureSourceConfig] = field(default_factory=list)
     name: str | None = None
+    #: How a ``stats_group``'s statistics are merged from its sources' (:mod:`.mixture_stats`):
+    #: ``min_max`` (StarVLA's default), ``weighted_average`` (StarVLA's other) or ``frames``
+    #: (LeRobot's ``aggregate_stats``).
+    stats_merge: str = STATS_MERGE[0]
 
 
 def load_mixture_config(path: str | Path) -> MixtureConfig:
@@ -133,12 +166,21 @@ def load_mixture_config(path: str | Path) -> MixtureConfig:
         raise MixtureError(f"--dataset.mixture={path} is not a valid mixture file: {e}") from e
     if not mixture.sources:
         raise MixtureError(f"--dataset.mixture={path} lists no sources.")
+    if mixture.stats_merge not in STATS_MERGE:
+        raise MixtureError(
+            f"--dataset.mixture={path}: stats_merge={mixture.stats_merge!r} is not one of {', '.join(STATS_MERGE)}."
+        )
     for i, src in enumerate(mixture.sources):
         if not src.repo_id:
             raise MixtureError(f"--dataset.mixture={path}: source {i} has no repo_id.")
         if not (src.weight > 0 and math.isfinite(src.weight)):
             raise MixtureError(
                 f"--dataset.mixture={path}: source {i} ({src.repo_id}) has weight {src.weight}."
+            )
+        if src.cameras is not None and (not src.cameras or len(set(src.cameras)) != len(src.cameras)):
+            raise MixtureError(
+                f"--dataset.mixture={path}: source {i} ({src.repo_id}) has cameras {src.cameras}; "
+                "list each camera to keep once (omit `cameras:` to keep all)."
             )
     return mixture
 
@@ -156,6 +198,15 @@ class ResolvedSource:
     rename_map: dict[str, str]
     episodes: list[int] | None
     revision: str | None
+    cameras: list[str] | None = None
+    task_from: str | None = None
+    #: The statistics group (``stats_group``, default ``name``).
+    stats_group: str = ""
+
+    @property
+    def label(self) -> str:
+        """How errors name the source."""
+        return f"Mixture source {self.name!r} ({self.root or self.repo_id})"
 
 
 def _default_name(src: MixtureSourceConfig) -> str:
@@ -171,6 +222,12 @@ def resolve_sources(mixture: MixtureConfig, base_root: str | Path | None) -> lis
         if not name or "/" in name:
             raise MixtureError(
                 f"Mixture source {i} ({src.repo_id}): name {name!r} must be non-empty, without '/'."
+            )
+        group = name if src.stats_group is None else src.stats_group
+        if not group or "/" in group:
+            raise MixtureError(
+                f"Mixture source {name!r}: stats_group {group!r} must be non-empty, without '/' "
+                "(it keys the checkpoint's statistics)."
             )
         if src.root is not None:
             root = Path(src.root)
@@ -189,6 +246,9 @@ def resolve_sources(mixture: MixtureConfig, base_root: str | Path | None) -> lis
                 rename_map=dict(src.rename_map),
                 episodes=None if src.episodes is None else list(src.episodes),
                 revision=src.revision,
+                cameras=None if src.cameras is None else list(src.cameras),
+                task_from=src.task_from,
+                stats_group=group,
             )
         )
     names = [s.name for s in out]
@@ -196,15 +256,18 @@ def resolve_sources(mixture: MixtureConfig, base_root: str | Path | None) -> lis
     if duplicates:
         raise MixtureError(
             f"Mixture sources share the name(s) {duplicates}; give each source its own `name:` "
-            "(names key the statistics and --policy.norm_source)."
+            "(names key the sampling shares and, without stats_group, the statistics)."
         )
     return out
 
 
 def load_source_metadata(src: ResolvedSource):
-    """The source's ``LeRobotDatasetMetadata`` (downloads ``meta/`` unless offline)."""
+    """The source's ``LeRobotDatasetMetadata`` (downloads ``meta/`` unless offline); a local folder
+    in another layout (v2.0 / v2.1) is :class:`~.errors.DatasetFormatError` with its conversion command."""
     from lerobot.datasets import LeRobotDatasetMetadata
 
+    if src.root is not None:
+        dataset_checks.check_format(src.label, src.root)
     try:
         return LeRobotDatasetMetadata(src.repo_id, root=src.root, revision=src.revision)
     except Exception as e:  # hub errors, FileNotFoundError, ... depending on the case
@@ -231,14 +294,52 @@ def _is_camera(ft: dict) -> bool:
     return ft.get("dtype") in CAMERA_DTYPES
 
 
-def renamed_features(src: ResolvedSource, features: dict[str, dict]) -> dict[str, dict]:
-    """The source's features under the policy's names (its ``rename_map`` applied), bookkeeping columns left out."""
-    unknown = sorted(k for k in src.rename_map if k not in features)
+def dropped_cameras(src: ResolvedSource, features: dict[str, dict]) -> list[str]:
+    """The source's cameras its ``cameras:`` keep list leaves out (checked: the list names cameras)."""
+    cameras = [k for k, ft in features.items() if _is_camera(ft)]
+    if src.cameras is None:
+        return []
+    unknown = [k for k in src.cameras if k not in cameras]
     if unknown:
         raise MixtureFeatureError(
-            f"Mixture source {src.name!r}: rename_map key(s) {unknown} are not features of "
-            f"{src.repo_id} (its features: {', '.join(k for k in features if k not in META_KEYS)})."
+            f"{src.label}: cameras {unknown} are not cameras of the dataset (its cameras: "
+            f"{', '.join(cameras) or 'none'}); `cameras:` lists the source's own keys, before rename_map."
         )
+    return [k for k in cameras if k not in src.cameras]
+
+
+def check_task_column(src: ResolvedSource, features: dict[str, dict]) -> None:
+    """``task_from`` names an integer column of the source."""
+    if src.task_from is None:
+        return
+    ft = features.get(src.task_from)
+    if ft is None:
+        others = [k for k in features if not k.startswith(OBS_PREFIX) and k != ACTION and k not in META_KEYS]
+        raise MixtureFeatureError(
+            f"{src.label}: task_from column {src.task_from!r} is not a column of the dataset (its other "
+            f"columns: {', '.join(others) or 'none'}); remove task_from to use task_index."
+        )
+    if not str(ft.get("dtype", "")).startswith("int"):
+        raise MixtureFeatureError(
+            f"{src.label}: task_from column {src.task_from!r} is {ft.get('dtype')}; it must hold int64 "
+            "indices into meta/tasks."
+        )
+
+
+def renamed_features(src: ResolvedSource, features: dict[str, dict]) -> dict[str, dict]:
+    """The source's kept features under the policy's names (``cameras`` keep list, then ``rename_map``),
+    bookkeeping columns and the ``task_from`` column left out."""
+    dropped = set(dropped_cameras(src, features))
+    check_task_column(src, features)
+    unknown = sorted(k for k in src.rename_map if k not in features or k in dropped)
+    if unknown:
+        gone = sorted(k for k in unknown if k in dropped)
+        raise MixtureFeatureError(
+            f"Mixture source {src.name!r}: rename_map key(s) {unknown} are not features of "
+            f"{src.repo_id} (its features: {', '.join(k for k in features if k not in META_KEYS)})"
+            + (f"; {gone} are left out by its `cameras:` keep list." if gone else ".")
+        )
+    features = {k: v for k, v in features.items() if k not in dropped and k != src.task_from}
     out: dict[str, dict] = {}
     for key, ft in features.items():
         if key in META_KEYS:
@@ -429,10 +530,13 @@ class MixtureMetadata:
     """``dataset.meta`` of a mixture: LeRobot's metadata surface over the harmonised features.
 
     ``features`` are the mixture's (what ``make_policy`` builds the policy from); ``stats``
-    is empty (no one set of statistics fits every source): the per-source statistics are
-    ``source_stats[name]`` under the policy's feature names, with ``source_features[name]``
-    the source's own shapes. ``fps``, ``robot_type`` and the episode fields are the first
-    source's.
+    is empty (no one set of statistics fits every source). Statistics are keyed by
+    ``source_names``, the **statistics groups** (each source's own name unless it names a
+    ``stats_group``; what the policy's normaliser keys its statistics by and ``source_index``
+    indexes): ``source_stats[group]`` under the policy's feature names (a group's sources'
+    statistics merged by ``stats_merge``) and ``source_features[group]`` the group's own shapes.
+    ``sampling_names`` / ``source_probabilities`` are per source (sampling, ``data/share``).
+    ``fps``, ``robot_type`` and the episode fields are the first source's.
     """
 
     def __init__(
@@ -443,29 +547,45 @@ class MixtureMetadata:
         *,
         mixture_name: str,
         mixture_path: str | None = None,
+        stats_merge: str = STATS_MERGE[0],
     ) -> None:
         self.sources = list(sources)
         self.source_metas = list(metas)
         self.harmonised = harmonised
         self.mixture_name = mixture_name
         self.mixture_path = mixture_path
+        self.stats_merge = stats_merge
         self.repo_id = f"mixture:{mixture_name}"
         self.root = None
         self.features = harmonised.features
         self.stats: dict[str, dict] = {}
-        self.source_names = [s.name for s in self.sources]
+        self.sampling_names = [s.name for s in self.sources]
         self.source_probabilities = [s.probability for s in self.sources]
-        self.source_features = {
-            s.name: feats for s, feats in zip(self.sources, harmonised.source_features, strict=True)
-        }
-        self.source_stats = {
-            s.name: renamed_stats(s, m.stats, set(harmonised.source_features[s.index]))
-            for s, m in zip(self.sources, self.source_metas, strict=True)
-        }
+        #: The statistics groups in order of first appearance, and each source's group index.
+        self.source_names: list[str] = list(dict.fromkeys(s.stats_group for s in self.sources))
+        self.group_index = [self.source_names.index(s.stats_group) for s in self.sources]
+        self.groups = {g: [s for s in self.sources if s.stats_group == g] for g in self.source_names}
+        own = dict(zip(self.sampling_names, harmonised.source_features, strict=True))
+        self.source_features = {}
+        self.source_stats = {}
+        for group, members in self.groups.items():
+            self.source_features[group] = _group_features(group, members, own)
+            keep = set(self.source_features[group])
+            member_stats = [renamed_stats(s, self.source_metas[s.index].stats, keep) for s in members]
+            self.source_stats[group] = merge_stats(
+                member_stats,
+                [s.weight for s in members],
+                [int(self.source_metas[s.index].total_frames) for s in members],
+                stats_merge,
+            )
         first = self.source_metas[0]
         self.fps = first.fps
         self.robot_type = getattr(first, "robot_type", None)
         self.info = {"fps": self.fps, "features": self.features, "robot_type": self.robot_type}
+
+    def own_features(self, index: int) -> dict[str, dict]:
+        """Source ``index``'s kept, renamed features (its native shapes)."""
+        return self.harmonised.source_features[index]
 
     @property
     def camera_keys(self) -> list[str]:
@@ -518,10 +638,55 @@ def build_mixture_metadata(cfg: TrainConfig) -> MixtureMetadata:
         max_state_dim=getattr(policy, "max_state_dim", None),
         max_action_dim=getattr(policy, "max_action_dim", None),
     )
+    norm_map = getattr(policy, "normalization_mapping", None) or {}
+    for src, meta in zip(sources, metas, strict=True):
+        kept = set(harmonised.source_features[src.index])
+        native = {k: ft for k, ft in meta.features.items() if src.rename_map.get(k, k) in kept}
+        dataset_checks.check_stats(src.label, Path(meta.root), meta.stats, native, norm_map)
     name = mixture.name or Path(cfg.dataset.mixture).stem
     return MixtureMetadata(
-        sources, metas, harmonised, mixture_name=name, mixture_path=str(cfg.dataset.mixture)
+        sources,
+        metas,
+        harmonised,
+        mixture_name=name,
+        mixture_path=str(cfg.dataset.mixture),
+        stats_merge=mixture.stats_merge,
     )
+
+
+def _group_features(group: str, members: Sequence[ResolvedSource], own: dict[str, dict]) -> dict[str, dict]:
+    """The features of a statistics group: its sources' (one space, or :class:`MixtureFeatureError`)."""
+    first = members[0]
+    ref = own[first.name]
+    for src in members[1:]:
+        feats = own[src.name]
+        for key in sorted(set(ref) | set(feats)):
+            a, b = _shape(ref.get(key)), _shape(feats.get(key))
+            if a and b and _is_camera(ref[key]):  # frames are resized: only the camera set counts
+                continue
+            if a != b:
+                raise MixtureFeatureError(
+                    f"Mixture sources {first.name!r} and {src.name!r} share stats_group {group!r}, but "
+                    f"{key!r} is {a or '(missing)'} in {first.name!r} and {b or '(missing)'} in {src.name!r}; "
+                    "one group's statistics describe one space: fix their cameras / rename_map or give "
+                    "them different stats_group."
+                )
+    return ref
+
+
+def check_mixture_files(cfg: TrainConfig, meta: MixtureMetadata) -> None:
+    """Every source's data files (and its kept cameras' videos, and its tasks) are readable:
+    :class:`~.errors.DatasetCheckError` naming the source and the file. Sources read from the
+    LeRobot cache while online are left to LeRobot's download."""
+    for src, source_meta in zip(meta.sources, meta.source_metas, strict=True):
+        if src.root is None and not _offline():
+            continue
+        files = dataset_checks.data_files(src.label, source_meta, src.episodes)
+        videos = [
+            k for k in source_meta.video_keys if src.rename_map.get(k, k) in meta.own_features(src.index)
+        ]
+        dataset_checks.check_videos(src.label, source_meta, src.episodes, videos)
+        dataset_checks.check_tasks(src.label, source_meta, files, src.task_from)
 
 
 def _visual_mode(policy: Any) -> str | None:
@@ -568,7 +733,8 @@ def _as_dtype(image: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
 
 
 class SourceTransform:
-    """Turns one source's item into a mixture item (rename, normalise, pad, tag); picklable."""
+    """Turns one source's item into a mixture item (rename, task, normalise with its group's
+    statistics, pad, tag); picklable."""
 
     def __init__(self, meta: MixtureMetadata, index: int, norm_map: dict[str, Any]) -> None:
         from lerobot.processor import NormalizerProcessorStep
@@ -577,8 +743,13 @@ class SourceTransform:
         src = meta.sources[index]
         self.index = index
         self.name = src.name
+        self.group = src.stats_group
+        self.group_index = meta.group_index[index]
         self.rename_map = dict(src.rename_map)
-        self.own = meta.source_features[src.name]
+        self.own = meta.own_features(index)
+        #: ``task_from``: the column and ``task_index`` -> text (the frame's task).
+        self.task_from = src.task_from
+        self.task_texts = dataset_checks.task_texts(meta.source_metas[index]) if src.task_from else {}
         self.keep = set(self.own) | set(META_KEYS) | {"task"}
         self.vector_sizes = {k: int(meta.features[k]["shape"][0]) for k in meta.harmonised.padded_vectors}
         self.action_size = int(meta.features[ACTION]["shape"][0])
@@ -590,7 +761,7 @@ class SourceTransform:
         self.normalizer = NormalizerProcessorStep(
             features=dataset_to_policy_features(self.own),
             norm_map=dict(norm_map),
-            stats=meta.source_stats[src.name],
+            stats=meta.source_stats[self.group],
         )
 
     def _rename(self, key: str) -> str:
@@ -599,12 +770,31 @@ class SourceTransform:
             return self.rename_map.get(base, base) + PAD_SUFFIX
         return self.rename_map.get(key, key)
 
+    def _task(self, item: dict[str, Any]) -> str:
+        value = item.get(self.task_from)
+        if value is None:
+            raise DatasetCheckError(
+                f"Mixture source {self.name!r}: its frames have no {self.task_from!r} column."
+            )
+        index = int(torch.as_tensor(value).reshape(-1)[0])
+        text = self.task_texts.get(index)
+        if not text:
+            raise DatasetCheckError(
+                f"Mixture source {self.name!r}: frame {int(item['index'])} has {self.task_from}={index}, "
+                f"{'an empty task' if text == '' else 'not a task index of meta/tasks'}."
+            )
+        return text
+
     def __call__(self, item: dict[str, Any]) -> dict[str, Any]:
         from lerobot.lerobot_types import TransitionKey
         from lerobot.processor.converters import create_transition
 
         out: dict[str, Any] = {}
+        if self.task_from is not None:
+            out["task"] = self._task(item)
         for key, value in item.items():
+            if key == "task" and self.task_from is not None:
+                continue
             new = self._rename(key)
             base = new[: -len(PAD_SUFFIX)] if new.endswith(PAD_SUFFIX) else new
             if base in self.keep:
@@ -629,7 +819,7 @@ class SourceTransform:
         for key in self.padded_cameras:
             out[key + PAD_SUFFIX] = torch.tensor(key not in self.own)
         out[ACTION_DIM_MASK] = mask
-        out[SOURCE_INDEX] = torch.tensor(self.index, dtype=torch.int64)
+        out[SOURCE_INDEX] = torch.tensor(self.group_index, dtype=torch.int64)
         out[INFO] = {SOURCE_NORMALIZED: torch.tensor(True)}
         return out
 
@@ -656,7 +846,10 @@ class MixtureDataset(torch.utils.data.Dataset):
     def __init__(self, meta: MixtureMetadata, datasets: Sequence[Any], norm_map: dict[str, Any]) -> None:
         self.meta = meta
         self.datasets = list(datasets)
+        #: What ``source_index`` indexes: the statistics groups (``meta.source_names``).
         self.source_names = list(meta.source_names)
+        #: The sources (sampling, ``data/share/<source>``).
+        self.sampling_names = list(meta.sampling_names)
         self.transforms = [SourceTransform(meta, i, norm_map) for i in range(len(self.datasets))]
         lengths = [len(d) for d in self.datasets]
         self.offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
@@ -699,6 +892,22 @@ class MixtureDataset(torch.utils.data.Dataset):
         return self.transforms[source](self.datasets[source][local])
 
 
+def drop_cameras(dataset: Any, cameras: Sequence[str]) -> None:
+    """Remove ``cameras`` from a loaded ``LeRobotDataset``: out of its features (so its reader
+    never decodes their videos) and, for image cameras, out of its frame table (never decoded)."""
+    if not cameras:
+        return
+    info = dataset.meta.info
+    images = [k for k in cameras if info.features[k]["dtype"] == "image"]
+    info.features = {k: v for k, v in info.features.items() if k not in cameras}
+    if images:
+        from lerobot.datasets.io_utils import hf_transform_to_torch
+
+        reader = dataset.reader
+        reader.hf_dataset = reader.hf_dataset.remove_columns(images)
+        reader.hf_dataset.set_transform(hf_transform_to_torch)
+
+
 def build_mixture_dataset(cfg: TrainConfig) -> MixtureDataset:
     """The sources as LeRobot datasets (each with the policy's delta timestamps at its own fps)."""
     from lerobot.datasets import LeRobotDataset
@@ -712,20 +921,24 @@ def build_mixture_dataset(cfg: TrainConfig) -> MixtureDataset:
     )
     datasets = []
     for src, source_meta in zip(meta.sources, meta.source_metas, strict=True):
-        datasets.append(
-            LeRobotDataset(
-                src.repo_id,
-                root=src.root,
-                episodes=src.episodes,
-                delta_timestamps=resolve_delta_timestamps(cfg.trainable_config, source_meta),
-                image_transforms=image_transforms,
-                revision=src.revision,
-                video_backend=cfg.dataset.video_backend,
-                return_uint8=True,
-                depth_output_unit=cfg.dataset.depth_output_unit,
-                tolerance_s=cfg.tolerance_s,
-            )
+        dropped = dropped_cameras(src, source_meta.features)
+        delta = resolve_delta_timestamps(cfg.trainable_config, source_meta)
+        if delta is not None:
+            delta = {k: v for k, v in delta.items() if k not in dropped}
+        dataset = LeRobotDataset(
+            src.repo_id,
+            root=src.root,
+            episodes=src.episodes,
+            delta_timestamps=delta or None,
+            image_transforms=image_transforms,
+            revision=src.revision,
+            video_backend=cfg.dataset.video_backend,
+            return_uint8=True,
+            depth_output_unit=cfg.dataset.depth_output_unit,
+            tolerance_s=cfg.tolerance_s,
         )
+        drop_cameras(dataset, dropped)
+        datasets.append(dataset)
     norm_map = dict(getattr(cfg.policy, "normalization_mapping", {}) or {})
     dataset = MixtureDataset(meta, datasets, norm_map)
     logger.info(
@@ -765,7 +978,7 @@ class MixtureSampler(SamplerPosition):
         self.num_replicas = num_replicas
         self.rank = rank
         self.seed = seed
-        self.source_names = list(dataset.source_names)
+        self.source_names = list(dataset.sampling_names)
         self.offsets = dataset.offsets
         self.frames = []
         for source in dataset.datasets:
@@ -841,8 +1054,50 @@ class MixtureSampler(SamplerPosition):
 
 
 # --------------------------------------------------------------------------- dry run
+def model_spaces(policy: Any, harmonised: Harmonised, index: int) -> dict[str, Any]:
+    """What reaches the model from source ``index``: its cameras (and the filler ones), the state
+    and action sizes after every transform of the policy. Read through the policy config's
+    generic surface: ``input_features`` / ``output_features`` set on a copy, LeRobot's
+    ``validate_features()`` (what ``make_policy`` runs: it maps the action to the model's), then
+    ``model_input_features`` where the config has it (the inputs after its observation
+    transforms), else ``input_features``."""
+    import copy
+
+    from lerobot.configs import FeatureType
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    own = harmonised.source_features[index]
+    features = dataset_to_policy_features(
+        {k: v for k, v in harmonised.features.items() if k not in META_KEYS}
+    )
+    config = copy.deepcopy(policy)
+    config.input_features = {k: ft for k, ft in features.items() if ft.type is not FeatureType.ACTION}
+    config.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
+    try:
+        if hasattr(config, "validate_features"):  # LeRobot's hook make_policy calls (drops / maps spaces)
+            config.validate_features()
+        model_in = dict(getattr(config, "model_input_features", None) or config.input_features)
+        model_out = dict(config.output_features)
+    except Exception as e:  # a transform that does not fit the source's space
+        return {"error": f"{type(e).__name__}: {e}"}
+
+    def size(feats: dict[str, Any], key: str) -> list[int] | None:
+        return list(feats[key].shape) if key in feats else None
+
+    return {
+        "cameras": [k for k in harmonised.cameras if k in own],
+        "filler_cameras": [k for k in harmonised.cameras if k not in own],
+        "state": {
+            "source": list(_shape(own[OBS_STATE])) if OBS_STATE in own else None,
+            "model": size(model_in, OBS_STATE),
+        },
+        "action": {"source": list(_shape(own[ACTION])), "model": size(model_out, ACTION)},
+    }
+
+
 def describe_mixture(cfg: TrainConfig) -> dict[str, Any]:
-    """The resolved mixture for ``--dry-run``: sources, weights, frames, features, normalisation."""
+    """The resolved mixture for ``--dry-run``: sources (weights, cameras, task column, statistics
+    group, frames, features, what reaches the model), statistics groups, normalisation."""
     mixture = load_mixture_config(cfg.dataset.mixture)
     sources = resolve_sources(mixture, cfg.dataset.root)
     report: dict[str, Any] = {
@@ -862,28 +1117,41 @@ def describe_mixture(cfg: TrainConfig) -> dict[str, Any]:
             "root": None if src.root is None else str(src.root),
             "weight": src.weight,
             "probability": src.probability,
+            "cameras": src.cameras,
             "rename_map": src.rename_map,
             "episodes": src.episodes,
+            "task_from": src.task_from,
+            "stats_group": src.stats_group,
         }
         try:
             meta = load_source_metadata(src)
-        except TrainerSetupError:
+        except TrainerSetupError as e:
             meta = None
             entry["frames"] = "unavailable offline" if _offline() else "unavailable"
             entry["features"] = "unavailable offline" if _offline() else "unavailable"
+            if isinstance(e, DatasetCheckError):
+                entry["error"] = str(e)
         else:
             entry["frames"] = int(meta.total_frames)
             entry["episodes_total"] = int(meta.total_episodes)
-            entry["features"] = {k: list(_shape(v)) for k, v in renamed_features(src, meta.features).items()}
+            try:
+                entry["features"] = {
+                    k: list(_shape(v)) for k, v in renamed_features(src, meta.features).items()
+                }
+            except MixtureFeatureError as e:
+                entry["features"] = f"unmappable: {e}"
         metas.append(meta)
         report["sources"].append(entry)
+    groups = list(dict.fromkeys(s.stats_group for s in sources))
     mapping = getattr(cfg.policy, "normalization_mapping", None) or {}
     report["normalization"] = {
         "per_source": True,
-        "sources": [s.name for s in sources],
+        "sources": groups,
+        "stats_groups": {g: [s.name for s in sources if s.stats_group == g] for g in groups},
+        "stats_merge": mixture.stats_merge,
         "modes": {str(k): str(getattr(v, "value", v)) for k, v in mapping.items()},
-        "eval": "choose the statistics with --policy.norm_source=NAME (lerobot-eval) / "
-        "--norm-source NAME (lerobot-layerroute-serve)",
+        "eval": "choose the statistics group with --policy.norm_source=NAME (lerobot-eval) / "
+        "--norm-source NAME (lerobot-layerroute-serve), StarVLA's unnorm_key",
     }
     if all(m is not None for m in metas):
         try:
@@ -898,6 +1166,8 @@ def describe_mixture(cfg: TrainConfig) -> dict[str, Any]:
         else:
             report["features"] = {k: list(_shape(v)) for k, v in h.features.items() if k not in META_KEYS}
             report["padded"] = {"vectors": h.padded_vectors, "cameras": h.padded_cameras}
+            for src, entry in zip(sources, report["sources"], strict=True):
+                entry["model_inputs"] = model_spaces(cfg.policy, h, src.index)
     else:
         report["features"] = "unavailable offline" if _offline() else "unavailable"
     return report

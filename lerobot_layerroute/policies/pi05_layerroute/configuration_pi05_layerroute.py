@@ -16,11 +16,13 @@ from lerobot.optim import AdamWConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from lerobot_layerroute.policies.action_transforms import build_action_transforms, resolve_action_features
 from lerobot_layerroute.policies.common import lookup_preset
 from lerobot_layerroute.policies.lr_schedules import ScaledWarmupConstantSchedulerConfig
 from lerobot_layerroute.policies.observation_transforms import (
     check_observation_transforms,
     model_input_features,
+    without_state,
 )
 from lerobot_layerroute.routing import RoutingConfig
 
@@ -67,6 +69,24 @@ class PI05LayerRouteConfig(PI05Config):
     #: Constructor arguments of those steps by registry name, e.g.
     #: ``{"layerroute_state_select": {"slices": [[0, 7], [22, 29], [7, 13], [29, 35], [41, 44]]}}``.
     observation_transform_args: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: Whether the policy takes the robot state. False (the SimplerEnv paper runs: StarVLA's
+    #: SimplerEnv models take no state and its SimplerEnv client sends none, issue 21):
+    #: ``observation.state`` is left out of ``input_features`` (the saved config has none, a
+    #: server serves frames without it) and the prompt is ``"Task: <task>;\nAction: "``.
+    use_state: bool = True
+    #: Registered action steps (see :mod:`lerobot_layerroute.policies.action_transforms`) that map
+    #: the dataset's action to the model's, e.g. RoboCasa-GR1's ``[layerroute_action_select]``
+    #: (29 of the 44 GR1 dimensions); ``output_features["action"]`` is then the model's (29-D)
+    #: and the postprocessor un-normalises and returns those 29 values in the selected order.
+    action_transforms: list[str] = field(default_factory=list)
+    #: Constructor arguments of those steps by registry name, e.g. ``{"layerroute_action_select":
+    #: {"slices": [[0, 7], [22, 29], [7, 13], [29, 35], [41, 44]]}}`` (``dim``, the dataset's
+    #: action width, is recorded at training).
+    action_transform_args: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: With ``action_transforms``: the postprocessor returns the full (dataset-width) action,
+    #: the unselected dimensions set to ``action_fill_value``, for envs that want the full vector.
+    full_action_output: bool = False
+    action_fill_value: float = 0.0
 
     # The paper's pi0.5 schedule (App. "Optimization details", Table 8).
     optimizer_lr: float = 5e-5
@@ -85,8 +105,14 @@ class PI05LayerRouteConfig(PI05Config):
         self.image_resolution = tuple(self.image_resolution)
         super().__post_init__()
         check_observation_transforms(
-            self.observation_transforms, self.observation_transform_args, self.normalization_mapping
+            self.observation_transforms,
+            self.observation_transform_args,
+            self.normalization_mapping,
+            use_state=self.use_state,
         )
+        build_action_transforms(self.action_transforms, self.action_transform_args)  # checked early
+        self.input_features = without_state(self.input_features, self.use_state)
+        resolve_action_features(self)
         self.routing.with_defaults(spec.vlm_layers, spec.action_memory_layers)
         self.routing.validate_layers(vlm_depth=spec.vlm_depth, action_depth=spec.action_depth)
         unknown = sorted(set(self.optimizer_group_lrs) - set(PARAMETER_GROUPS))
@@ -124,13 +150,17 @@ class PI05LayerRouteConfig(PI05Config):
         return {**dict.fromkeys(PARAMETER_GROUPS, self.optimizer_lr), **self.optimizer_group_lrs}
 
     def validate_features(self) -> None:
-        super().validate_features()
+        super().validate_features()  # LeRobot's adds a state feature where there is none
+        self.input_features = without_state(self.input_features, self.use_state)
+        resolve_action_features(self)  # the dataset's action -> the model's (policy.action_transforms)
         action = self.output_features[ACTION].shape[0]
         if action > self.max_action_dim:
             raise ValueError(
                 f"The action dimension {action} is larger than policy.max_action_dim={self.max_action_dim}; "
                 "raise policy.max_action_dim."
             )
+        if not self.use_state:
+            return
         state = self.model_input_features[OBS_STATE].shape[0]  # after the observation transforms
         if state > self.max_state_dim:
             raise ValueError(

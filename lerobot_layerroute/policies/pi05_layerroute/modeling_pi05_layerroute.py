@@ -20,7 +20,11 @@ import torch
 import torch.nn.functional as F
 from lerobot.configs import PreTrainedConfig
 from lerobot.policies.common.flow_matching import euler_integrate
-from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+from lerobot.policies.common.vla_utils import (
+    create_sinusoidal_pos_embedding,
+    make_att_2d_masks,
+    prepare_attention_masks_4d,
+)
 from lerobot.policies.pi05.modeling_pi05 import PaliGemmaWithExpertModel, PI05Policy, PI05Pytorch
 from lerobot.policies.pi_gemma import (
     PaliGemmaForConditionalGenerationWithPiGemma,
@@ -32,6 +36,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_LANGUAGE_ATTENTION_M
 from torch import Tensor, nn
 from transformers.models.auto import CONFIG_MAPPING
 
+from lerobot_layerroute.policies.action_transforms import model_action_mask
 from lerobot_layerroute.policies.common import (
     ROUTING_PREFIX,
     LayerRoutePolicy,
@@ -42,8 +47,8 @@ from lerobot_layerroute.policies.common import (
 from lerobot_layerroute.policies.normalization import (
     ACTION_DIM_MASK,
     absent_camera_ok,
+    bind_norm_source,
     padded_cameras,
-    register_norm_source,
 )
 from lerobot_layerroute.policies.weight_loading import load_routed_state_dict
 from lerobot_layerroute.routing import RoutingRecorder
@@ -197,6 +202,32 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
         self.layerroute.start_memory(state)
         return state
 
+    def embed_suffix(self, noisy_actions: Tensor, timestep: Tensor):
+        """LeRobot's suffix embedding, its inputs cast to the dtype the projections hold (issue 20:
+        DeepSpeed bf16 holds every weight in bf16). The time embedding is computed from the float32
+        time, then cast; in float32 this is LeRobot's computation exactly."""
+        time_emb = create_sinusoidal_pos_embedding(
+            timestep,
+            self.action_in_proj.out_features,
+            min_period=self.config.min_period,
+            max_period=self.config.max_period,
+            device=timestep.device,
+        ).to(self.time_mlp_in.weight.dtype)
+        action_emb = self._apply_checkpoint(
+            self.action_in_proj, noisy_actions.to(self.action_in_proj.weight.dtype)
+        )
+
+        def time_mlp(emb: Tensor) -> Tensor:
+            return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))
+
+        adarms_cond = self._apply_checkpoint(time_mlp, time_emb)
+        batch, horizon = action_emb.shape[:2]
+        pad_masks = torch.ones(batch, horizon, dtype=torch.bool, device=timestep.device)
+        # Image, language and state tokens do not attend to the action tokens.
+        att = [1] + [0] * (self.config.chunk_size - 1)
+        att_masks = torch.tensor(att, dtype=action_emb.dtype, device=action_emb.device)
+        return action_emb, pad_masks, att_masks[None, :].expand(batch, len(att)), adarms_cond
+
     # ---------------------------------------------------------- training path
     def predict_velocity_joint(self, images, img_masks, tokens, masks, x_t: Tensor, time: Tensor) -> Tensor:
         """v_t from a joint prefix/suffix pass (the training path), float32 [B, H, A]."""
@@ -237,9 +268,10 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
         return self._project_actions(suffix, adarms_cond)
 
     def _project_actions(self, suffix: Tensor, adarms_cond: Tensor) -> Tensor:
+        """The velocity in float32 (the loss and the Euler steps are float32 whatever the weights)."""
         suffix, _ = layernorm_forward(self._expert_model.norm, suffix, adarms_cond)
-        suffix = suffix[:, -self.config.chunk_size :].to(dtype=torch.float32)
-        return self.action_out_proj(suffix)
+        suffix = suffix[:, -self.config.chunk_size :].to(dtype=self.action_out_proj.weight.dtype)
+        return self.action_out_proj(suffix).to(dtype=torch.float32)
 
     def forward(self, images, img_masks, tokens, masks, actions, noise, time) -> Tensor:
         """Flow-matching loss per element (LeRobot's objective, routed layers)."""
@@ -253,6 +285,7 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
     def encode_context(self, images, img_masks, tokens, masks) -> VLMContext:
         """Run the prefix once: KV cache, pad mask and the VLM bank the routers read."""
         prefix_embs, prefix_pad_masks, prefix_att_masks = self.embed_prefix(images, img_masks, tokens, masks)
+        (prefix_embs,) = self._cast_like_backbone(prefix_embs)
         att_4d = prepare_attention_masks_4d(make_att_2d_masks(prefix_pad_masks, prefix_att_masks))
         position_ids = torch.cumsum(prefix_pad_masks, dim=1) - 1
         self._language_model.config._attn_implementation = "eager"
@@ -386,7 +419,7 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
         )
         policy.loading_report = report
         policy.remember_checkpoint_features(saved)
-        register_norm_source(policy, pretrained_name_or_path, **hub_kwargs)  # multi-source checkpoints
+        bind_norm_source(policy, pretrained_name_or_path, **hub_kwargs)  # this instance's statistics
         if report["new"]:
             logging.info(
                 "pi05_layerroute: loaded %d base tensors; %d LayerRoute tensors are new (initialised).",
@@ -459,7 +492,7 @@ class PI05LayerRoutePolicy(LayerRoutePolicy, PI05Policy):
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         """LeRobot's pi0.5 loss; with ``action_dim_mask`` (a mixture's padded action dimensions)
         the masked dimensions add no loss and each sample averages over its own dimensions."""
-        mask = batch.get(ACTION_DIM_MASK)
+        mask = model_action_mask(self.config, batch.get(ACTION_DIM_MASK))  # action_transforms
         if mask is None:
             return super().forward(batch, reduction)
         images, img_masks = self._preprocess_images(batch)

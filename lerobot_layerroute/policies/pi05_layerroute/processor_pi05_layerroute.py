@@ -6,7 +6,10 @@ tokenizer taken from ``policy.tokenizer_name`` (hub id or local directory) and a
 vocabulary check against the model's embedding table. ``policy.observation_transforms``
 (registered steps, e.g. picking RoboCasa-GR1's 29 joints) run between normalisation and the
 state discretisation; the state is not padded (the prompt holds one token per state value),
-only the action target is, to ``max_action_dim``, by the policy.
+only the action target is, to ``max_action_dim``, by the policy. ``policy.action_transforms``
+(e.g. RoboCasa-GR1's 29 action dimensions) select the action target after normalisation, and
+the postprocessor un-normalises with the dataset's statistics and selects again
+(:mod:`..action_transforms`). With ``policy.use_state=false`` the prompt has no state.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import OBS_STATE
 
+from ..action_transforms import action_transform_steps
 from ..feature_check import FeatureCheckProcessorStep
 from ..normalization import feature_check_features, mixture_sources, normalization_steps
 from ..observation_transforms import build_observation_transforms
@@ -39,10 +43,18 @@ from .configuration_pi05_layerroute import PI05LayerRouteConfig
 @ProcessorStepRegistry.register(name="pi05_layerroute_prepare_state_tokenizer_processor_step")
 @dataclass
 class PI05LayerRoutePrepareStateStep(Pi05PrepareStateTokenizerProcessorStep):
-    """LeRobot's pi0.5 state-into-prompt step, with errors that name the missing key."""
+    """LeRobot's pi0.5 state-into-prompt step, with errors that name the missing key.
+
+    ``use_state=False`` (``policy.use_state``): the prompt is ``"Task: <task>;\nAction: "``,
+    pi0.5's prompt without its ``State:`` part, and any state in the observation is ignored.
+    """
+
+    use_state: bool = True
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
         observation = transition.get(TransitionKey.OBSERVATION) or {}
+        if not self.use_state:
+            return self._prompt_without_state(transition)
         if observation.get(OBS_STATE) is None:
             raise KeyError(
                 f"pi05_layerroute needs '{OBS_STATE}' in the observation (it is discretised into the "
@@ -55,6 +67,22 @@ class PI05LayerRoutePrepareStateStep(Pi05PrepareStateTokenizerProcessorStep):
                 "(LeRobot datasets provide it as 'task')."
             )
         return super().__call__(transition)
+
+    def _prompt_without_state(self, transition: EnvTransition) -> EnvTransition:
+        complementary = dict(transition.get(TransitionKey.COMPLEMENTARY_DATA) or {})
+        tasks = complementary.get(self.task_key)
+        if tasks is None:
+            raise KeyError(f"pi05_layerroute needs the task string '{self.task_key}' in the batch.")
+        tasks = [tasks] if isinstance(tasks, str) else list(tasks)
+        complementary[self.task_key] = [
+            f"Task: {t.strip().replace('_', ' ').replace(chr(10), ' ')};\nAction: " for t in tasks
+        ]
+        out = dict(transition)
+        out[TransitionKey.COMPLEMENTARY_DATA] = complementary
+        return out
+
+    def get_config(self) -> dict[str, Any]:
+        return {"max_state_dim": self.max_state_dim, "task_key": self.task_key, "use_state": self.use_state}
 
 
 def make_tokenizer_step(config: PI05LayerRouteConfig) -> TokenizerProcessorStep:
@@ -95,6 +123,8 @@ def make_pi05_layerroute_pre_post_processors(
             "policy.use_relative_actions is not supported with --dataset.mixture (frames are "
             "normalised per source before the relative-action step would run)."
         )
+    # e.g. RoboCasa-GR1's 29 action dimensions (policy.action_transforms)
+    select_actions, scatter_actions, output_actions = action_transform_steps(config)
     input_steps: list[ProcessorStep] = [
         steps.rename_observations,
         steps.add_batch_dim,
@@ -103,13 +133,16 @@ def make_pi05_layerroute_pre_post_processors(
         normalize,  # before the state step: it discretises the normalised state
         # e.g. RoboCasa-GR1's 29 joints out of 44 (policy.observation_transforms)
         *build_observation_transforms(config.observation_transforms, config.observation_transform_args),
-        PI05LayerRoutePrepareStateStep(max_state_dim=config.max_state_dim),
+        *select_actions,
+        PI05LayerRoutePrepareStateStep(max_state_dim=config.max_state_dim, use_state=config.use_state),
         make_tokenizer_step(config),
         steps.to_device,
     ]
     output_steps: list[ProcessorStep] = [
+        *scatter_actions,  # the model's actions into the dataset's vector, for its statistics
         unnormalize,
         AbsoluteActionsProcessorStep(enabled=config.use_relative_actions, relative_step=relative_step),
+        *output_actions,
         steps.to_cpu,
     ]
     return make_policy_processor_pipelines(input_steps=input_steps, output_steps=output_steps)

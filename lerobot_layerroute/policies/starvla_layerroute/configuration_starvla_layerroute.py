@@ -15,11 +15,13 @@ from lerobot.configs import FeatureType, NormalizationMode, PolicyFeature, PreTr
 from lerobot.optim import AdamWConfig
 from lerobot.utils.constants import ACTION
 
+from lerobot_layerroute.policies.action_transforms import build_action_transforms, resolve_action_features
 from lerobot_layerroute.policies.common import lookup_preset
 from lerobot_layerroute.policies.lr_schedules import ScaledWarmupCosineSchedulerConfig
 from lerobot_layerroute.policies.observation_transforms import (
     check_observation_transforms,
     model_input_features,
+    without_state,
 )
 from lerobot_layerroute.routing import RoutingConfig
 
@@ -91,6 +93,24 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
     #: Constructor arguments of those steps by registry name, e.g.
     #: ``{"layerroute_joint_sincos": {"groups": [7, 7, 6, 6, 3]}}``.
     observation_transform_args: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: Whether the policy takes the robot state. False (the SimplerEnv paper runs: StarVLA's
+    #: SimplerEnv models take no state and its SimplerEnv client sends none, issue 21):
+    #: ``observation.state`` is left out of ``input_features`` (the saved config has none, a
+    #: server serves frames without it) and the action head has no state encoder.
+    use_state: bool = True
+    #: Registered action steps (see :mod:`lerobot_layerroute.policies.action_transforms`) that map
+    #: the dataset's action to the model's, e.g. RoboCasa-GR1's ``[layerroute_action_select]``
+    #: (29 of the 44 GR1 dimensions, in StarVLA's evaluator order); ``output_features["action"]``
+    #: is then the model's (29-D) and the postprocessor returns those 29 values un-normalised.
+    action_transforms: list[str] = field(default_factory=list)
+    #: Constructor arguments of those steps by registry name, e.g. ``{"layerroute_action_select":
+    #: {"slices": [[0, 7], [22, 29], [7, 13], [29, 35], [41, 44]]}}`` (``dim``, the dataset's
+    #: action width, is recorded at training).
+    action_transform_args: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: With ``action_transforms``: the postprocessor returns the full (dataset-width) action,
+    #: the unselected dimensions set to ``action_fill_value``, for envs that want the full vector.
+    full_action_output: bool = False
+    action_fill_value: float = 0.0
 
     #: Learning rates by parameter group (``vlm``, ``action``, ``routing``); groups not named
     #: keep the paper's (:data:`DEFAULT_GROUP_LRS`), e.g. ``{"routing": 3e-4}``.
@@ -127,8 +147,14 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
                 f"{list(PARAMETER_GROUPS)}."
             )
         check_observation_transforms(
-            self.observation_transforms, self.observation_transform_args, self.normalization_mapping
+            self.observation_transforms,
+            self.observation_transform_args,
+            self.normalization_mapping,
+            use_state=self.use_state,
         )
+        build_action_transforms(self.action_transforms, self.action_transform_args)  # checked early
+        self.input_features = without_state(self.input_features, self.use_state)
+        resolve_action_features(self)
         self.routing.with_defaults(spec.vlm_layers, spec.action_memory_layers)
         # The VLM depth is checked when the VLM is built (any VLM id may be configured).
         self.routing.validate_layers(vlm_depth=None, action_depth=spec.action_depth)
@@ -161,6 +187,8 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
         return self.vlm_name_or_path if self.tokenizer_name is None else self.tokenizer_name
 
     def validate_features(self) -> None:
+        self.input_features = without_state(self.input_features, self.use_state)
+        resolve_action_features(self)  # the dataset's action -> the model's (policy.action_transforms)
         if not self.image_features:
             raise ValueError("starvla_layerroute needs at least one camera (a VISUAL input feature).")
         if ACTION not in self.output_features:

@@ -237,8 +237,12 @@ class StarVLAActionHead(nn.Module):
         return (t * self.spec.timestep_buckets).long()
 
     def embed(self, x_t: Tensor, t_discrete: Tensor, state: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Initial action sequence [B, 1 + F + H, D] and the timestep embedding [B, D]."""
-        actions = self.action_encoder(x_t, t_discrete)
+        """Initial action sequence [B, 1 + F + H, D] and the timestep embedding [B, D].
+
+        The float32 noised actions (and the state, below) are cast to the dtype the head's weights
+        hold: bf16 under DeepSpeed (issue 20), a no-op in float32 and under autocast.
+        """
+        actions = self.action_encoder(x_t.to(self.action_encoder.layer1.weight.dtype), t_discrete)
         positions = torch.arange(actions.shape[1], device=actions.device)
         actions = actions + self.position_embedding(positions)[None].to(actions.dtype)
         batch = x_t.shape[0]

@@ -20,6 +20,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor, nn
 
+from lerobot_layerroute.policies.action_transforms import model_action_mask
 from lerobot_layerroute.policies.common import (
     ROUTING_PREFIX,
     LayerRoutePolicy,
@@ -30,8 +31,8 @@ from lerobot_layerroute.policies.common import (
 from lerobot_layerroute.policies.normalization import (
     ACTION_DIM_MASK,
     absent_camera_ok,
+    bind_norm_source,
     padded_cameras,
-    register_norm_source,
 )
 from lerobot_layerroute.policies.weight_loading import load_routed_state_dict
 from lerobot_layerroute.routing import RoutingRecorder
@@ -235,7 +236,7 @@ class StarVLALayerRoutePolicy(LayerRoutePolicy, PreTrainedPolicy):
             )
         # Padded action dimensions add no loss: a mixture's per-source mask, and the head's
         # width beyond the dataset's action (policy.max_action_dim).
-        mask = batch.get(ACTION_DIM_MASK)
+        mask = model_action_mask(self.config, batch.get(ACTION_DIM_MASK))  # action_transforms
         width = self.model.head.action_dim
         if mask is not None or width > expected:
             if mask is None:
@@ -310,7 +311,7 @@ class StarVLALayerRoutePolicy(LayerRoutePolicy, PreTrainedPolicy):
             **hub_kwargs,
         )
         policy.remember_checkpoint_features(saved)
-        register_norm_source(policy, pretrained_name_or_path, **hub_kwargs)  # multi-source checkpoints
+        bind_norm_source(policy, pretrained_name_or_path, **hub_kwargs)  # this instance's statistics
         if policy.loading_report["new"]:
             logging.info(
                 "starvla_layerroute: %d LayerRoute tensors are new.", len(policy.loading_report["new"])

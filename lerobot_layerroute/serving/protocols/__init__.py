@@ -32,8 +32,9 @@ class Protocol:
         """The frame sent on connection, or None."""
         return None
 
-    def handle(self, message: bytes | str) -> bytes | str:
-        """The reply frame to one request frame; must not raise."""
+    def handle(self, message: bytes | str, session: dict[str, Any] | None = None) -> bytes | str:
+        """The reply frame to one request frame; must not raise. ``session``: the connection's
+        state, kept by the server between its requests (None: no session)."""
         raise NotImplementedError
 
     @staticmethod

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Any
 
 from .. import msgpack_numpy
 from ..policy import MalformedObservationError
@@ -23,7 +24,7 @@ class OpenPIProtocol(Protocol):
     def greeting(self) -> bytes:
         return msgpack_numpy.packb(self.policy.metadata)
 
-    def handle(self, message: bytes | str) -> bytes | str:
+    def handle(self, message: bytes | str, session: dict[str, Any] | None = None) -> bytes | str:
         start = time.monotonic()
         try:
             request = self.decode(message)
