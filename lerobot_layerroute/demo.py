@@ -1,13 +1,13 @@
 """End-to-end demo that learns, offline on a CPU: record Fetch, ``lerobot-train``, ``lerobot-eval``.
 
 1. builds a tiny WordPiece tokenizer holding the instructions' words
-   (:func:`lerobot_layerroute.testing.build_tiny_tokenizer`),
+   (:func:`lerobot_layerroute.fixtures.build_tiny_tokenizer`),
 2. records 400 scripted-expert episodes of ``FetchReach-v4`` into a LeRobotDataset v3
    (:func:`lerobot_layerroute.envs.record.record_dataset`: a slow (0.25), slightly noisy
    proportional controller, about 11 frames per episode; the state without its velocity
    terms, ``--env.state_velocities=false``),
 3. saves the untrained initialisation of a tiny ``pi05_layerroute`` with the dataset's
-   normalisation (:func:`lerobot_layerroute.testing.save_initial_checkpoint`), the baseline,
+   normalisation (:func:`lerobot_layerroute.fixtures.save_initial_checkpoint`), the baseline,
 4. trains ``pi05_layerroute`` (``preset=tiny``, chunk 5, 1500 steps of 32, lr 1e-3) with the
    unmodified ``lerobot-train``,
 5. evaluates both checkpoints with the unmodified ``lerobot-eval --env.type=gymnasium_robotics
@@ -16,7 +16,7 @@
    (:func:`routing_heatmap`, through :mod:`lerobot_layerroute.diagnostics.analyze`),
 
 one function per stage (:func:`main` calls them in turn), streaming the commands' output
-(:mod:`lerobot_layerroute.testing.commands`), then prints both success rates, the wall time and the
+(:mod:`lerobot_layerroute.fixtures.commands`), then prints both success rates, the wall time and the
 heatmap path (also written to ``demo_summary.json``). Every process runs with one torch
 thread (``--num-threads``). Everything lives under ``--output-dir`` (default
 ``outputs/demo``), whose sub-folders are replaced on each run.
@@ -38,7 +38,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lerobot_layerroute.testing import (
+from lerobot_layerroute.fixtures import (
     OFFLINE_ENV,
     lerobot_eval_command,
     lerobot_train_command,
@@ -232,8 +232,8 @@ def setup(args: argparse.Namespace) -> DemoRun:
 
 def build_tokenizer(run: DemoRun) -> Path:
     """Stage 1: the tiny tokenizer, holding the words of every task's instruction."""
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-    from lerobot_layerroute.testing.datasets import gymnasium_robotics_instructions
+    from lerobot_layerroute.fixtures import build_tiny_tokenizer
+    from lerobot_layerroute.fixtures.datasets import gymnasium_robotics_instructions
 
     print(f"[demo] building the tiny tokenizer in {run.dir('tokenizer')}", flush=True)
     return build_tiny_tokenizer(run.dir("tokenizer"), texts=gymnasium_robotics_instructions())
@@ -269,7 +269,7 @@ def record(run: DemoRun) -> RecordSummary:
 
 def save_untrained(run: DemoRun) -> Path:
     """Stage 3: the untrained initialisation with the dataset's normalisation (the baseline)."""
-    from lerobot_layerroute.testing import save_initial_checkpoint
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
 
     print(f"[demo] saving the untrained initialisation in {run.dir('untrained')}", flush=True)
     return save_initial_checkpoint(

@@ -39,7 +39,7 @@ SOURCES = (
 
 
 def make_sources(root: Path, image_size: int) -> Path:
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     for name, episodes, frames, camera, state, action, scale, offset, seed in SOURCES:
         make_synthetic_dataset(

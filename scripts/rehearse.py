@@ -4,7 +4,7 @@ For each of the six benchmark x policy runs (LIBERO, SimplerEnv, RoboCasa-GR1 x 
 starvla_layerroute), on this machine's CPU:
 
 1. **data**: stand-ins of the run's datasets in their *published* formats
-   (:mod:`lerobot_layerroute.testing.published`: LIBERO v3.0; Bridge, Fractal and the GR1 task
+   (:mod:`lerobot_layerroute.fixtures.published`: LIBERO v3.0; Bridge, Fractal and the GR1 task
    folders v2.0), the v2.0 ones turned into v3.0 by ``lerobot-layerroute-prepare`` (Bridge with
    ``--cameras=observation.images.image_0``), laid out under ``DATASET_ROOT`` as the paper's
    mixture files expect (RoboCasa-GR1: the first ``--gr1-tasks`` of the 24 sources of
@@ -17,7 +17,7 @@ starvla_layerroute), on this machine's CPU:
 4. **eval**: through the path the benchmark uses. LIBERO: ``lerobot-eval --env.type=libero``
    (LIBERO's assets: ``make libero-assets``). SimplerEnv and RoboCasa-GR1: the server started as the
    README says for StarVLA's evaluators, queried with requests shaped as StarVLA's own clients send
-   them (:mod:`lerobot_layerroute.testing.starvla_clients`: ``ModelClient`` for ``widowx_bridge``
+   them (:mod:`lerobot_layerroute.fixtures.starvla_clients`: ``ModelClient`` for ``widowx_bridge``
    and ``google_robot``, ``PolicyWarper`` with batch 2).
 
 It prints one table, a row per run: the step reached and ``ok`` or the first error line of the
@@ -155,7 +155,7 @@ def _gr1_subset(work: Path, count: int) -> tuple[Path, list[dict]]:
 
 
 def build_data(benchmark: str, work: Path, size: dict) -> Data:
-    from lerobot_layerroute.testing import published
+    from lerobot_layerroute.fixtures import published
 
     raw, root = work / "raw" / benchmark, work / "data" / benchmark
     if root.exists():
@@ -191,9 +191,9 @@ def build_tokenizers(work: Path, tasks: Sequence[str]) -> dict[str, Path]:
     the tiny LeRobot pi05 base checkpoint that stands in for ``lerobot/pi05_base``."""
     from lerobot.configs import FeatureType, PolicyFeature
 
-    from lerobot_layerroute.testing.checkpoints import save_tiny_pi05_base
-    from lerobot_layerroute.testing.qwen_vl import build_tiny_qwen3_vl
-    from lerobot_layerroute.testing.tokenizer import build_tiny_tokenizer
+    from lerobot_layerroute.fixtures.checkpoints import save_tiny_pi05_base
+    from lerobot_layerroute.fixtures.qwen_vl import build_tiny_qwen3_vl
+    from lerobot_layerroute.fixtures.tokenizer import build_tiny_tokenizer
 
     for name in ("tokenizer", "qwen_vl", "pi05_base"):
         if (work / name).exists():
@@ -372,9 +372,9 @@ def eval_starvla_clients(
     simulator must equal the same client fed by in-process inference (same group), to 1e-5."""
     import numpy as np
 
+    from lerobot_layerroute.fixtures import starvla_clients as clients
     from lerobot_layerroute.serving import ServedPolicy
     from lerobot_layerroute.serving.inputs import InputOptions
-    from lerobot_layerroute.testing import starvla_clients as clients
 
     flags = SERVE_FLAGS.get((benchmark, policy), ())
     server, port = _serve(checkpoint, work, (*flags, "--seed", str(SERVE_SEED)))

@@ -1,6 +1,6 @@
 """Shared fixtures: offline tiny tokenizers, small LeRobot datasets and an untrained checkpoint.
 
-Each is built once per session under pytest's tmp dir with :mod:`lerobot_layerroute.testing`;
+Each is built once per session under pytest's tmp dir with :mod:`lerobot_layerroute.fixtures`;
 nothing touches the Hugging Face Hub. The PushT/synthetic ones serve the policy and training
 tests; the FetchReach ones (``fetch_*``) serve the env, serving and demo tests.
 """
@@ -51,8 +51,8 @@ class CheckpointInfo:
 @pytest.fixture(scope="session")
 def tiny_tokenizer_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A WordPiece tokenizer directory loadable with ``AutoTokenizer`` offline (vocab <= 1024)."""
-    from lerobot_layerroute.testing.datasets import PUSHT_TASK, SYNTHETIC_TASKS
-    from lerobot_layerroute.testing.tokenizer import build_tiny_tokenizer
+    from lerobot_layerroute.fixtures.datasets import PUSHT_TASK, SYNTHETIC_TASKS
+    from lerobot_layerroute.fixtures.tokenizer import build_tiny_tokenizer
 
     return build_tiny_tokenizer(
         tmp_path_factory.mktemp("tiny_tokenizer"), texts=[*SYNTHETIC_TASKS, PUSHT_TASK]
@@ -62,7 +62,7 @@ def tiny_tokenizer_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def synthetic_dataset(tmp_path_factory: pytest.TempPathFactory) -> SyntheticDatasetInfo:
     """A 2-episode, 2-camera, 56x56 image dataset with two tasks (written once per session)."""
-    from lerobot_layerroute.testing.datasets import SYNTHETIC_TASKS, make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import SYNTHETIC_TASKS, make_synthetic_dataset
 
     info = SyntheticDatasetInfo(
         root=tmp_path_factory.mktemp("synthetic_dataset") / "local_synthetic",
@@ -91,8 +91,8 @@ def synthetic_dataset(tmp_path_factory: pytest.TempPathFactory) -> SyntheticData
 @pytest.fixture(scope="session")
 def tiny_qwen_vl_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A local Qwen3-VL processor (tokenizer + image processor) plus a tiny config, offline."""
-    from lerobot_layerroute.testing.datasets import PUSHT_TASK, SYNTHETIC_TASKS
-    from lerobot_layerroute.testing.qwen_vl import build_tiny_qwen3_vl
+    from lerobot_layerroute.fixtures.datasets import PUSHT_TASK, SYNTHETIC_TASKS
+    from lerobot_layerroute.fixtures.qwen_vl import build_tiny_qwen3_vl
 
     return build_tiny_qwen3_vl(
         tmp_path_factory.mktemp("tiny_qwen3_vl"),
@@ -104,8 +104,8 @@ def tiny_qwen_vl_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def fetch_tokenizer_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The tiny tokenizer holding the words of every gymnasium-robotics task's instruction."""
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-    from lerobot_layerroute.testing.datasets import gymnasium_robotics_instructions
+    from lerobot_layerroute.fixtures import build_tiny_tokenizer
+    from lerobot_layerroute.fixtures.datasets import gymnasium_robotics_instructions
 
     return build_tiny_tokenizer(
         tmp_path_factory.mktemp("fetch_tokenizer"), texts=gymnasium_robotics_instructions()
@@ -115,7 +115,7 @@ def fetch_tokenizer_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def fetch_reach_dataset(tmp_path_factory: pytest.TempPathFactory) -> RecordedDatasetInfo:
     """Two scripted-expert ``FetchReach-v4`` episodes (64x64 external camera, 16-value state)."""
-    from lerobot_layerroute.testing.datasets import record_gymnasium_robotics_dataset
+    from lerobot_layerroute.fixtures.datasets import record_gymnasium_robotics_dataset
 
     info = RecordedDatasetInfo(
         root=tmp_path_factory.mktemp("fetch_reach") / "data", repo_id="local/reach", task="FetchReach-v4"
@@ -131,7 +131,7 @@ def fetch_reach_checkpoint(
     fetch_tokenizer_dir: Path,
 ) -> CheckpointInfo:
     """An untrained tiny ``pi05_layerroute`` for :func:`fetch_reach_dataset` (chunk 10, 5 actions executed)."""
-    from lerobot_layerroute.testing import save_initial_checkpoint
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
 
     chunk_size, n_action_steps = 10, 5
     path = save_initial_checkpoint(

@@ -59,7 +59,7 @@ def write_mixture(path: Path, weights: dict[str, float] | None = None, extra: st
 
 
 def make_mixture_datasets(base: Path) -> MixtureDatasets:
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     root = base / "sources"
     for name, episodes, frames, camera, size, state, action, scale, offset, seed in SOURCES:

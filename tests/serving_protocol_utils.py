@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lerobot_layerroute.testing import save_initial_checkpoint
+from lerobot_layerroute.fixtures import save_initial_checkpoint
 
 TASK = "FetchReach-v4"
 CAMERA = "observation.images.external_camera_0"

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_layerroute.testing import subprocess_env
+from lerobot_layerroute.fixtures import subprocess_env
 
 
 class ServerProcess:

@@ -37,8 +37,8 @@ pytestmark = pytest.mark.timeout(900)
 @pytest.fixture(scope="module")
 def fetch3(tmp_path_factory):
     """Tokenizer + one 6-step expert episode of each Fetch task in one dataset (state padded to 20)."""
-    from lerobot_layerroute.testing import build_tiny_tokenizer
-    from lerobot_layerroute.testing.datasets import record_gymnasium_robotics_dataset
+    from lerobot_layerroute.fixtures import build_tiny_tokenizer
+    from lerobot_layerroute.fixtures.datasets import record_gymnasium_robotics_dataset
 
     tmp = tmp_path_factory.mktemp("ablate_fetch3")
     tokenizer = build_tiny_tokenizer(tmp / "tokenizer", texts=instructions())
@@ -244,10 +244,10 @@ def _analyse(checkpoint: Path, fetch3, out: Path) -> dict:
 @pytest.mark.parametrize("policy_type", ["pi05_layerroute", "starvla_layerroute"])
 def test_untrained_routed_checkpoint_has_zero_mds(fetch3, tmp_path, policy_type):
     """At initialisation every router is uniform: no change of MDS, no JS between the tasks."""
-    from lerobot_layerroute.testing import save_initial_checkpoint
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
 
     if policy_type == "starvla_layerroute":
-        from lerobot_layerroute.testing import build_tiny_qwen3_vl
+        from lerobot_layerroute.fixtures import build_tiny_qwen3_vl
 
         tokenizer = build_tiny_qwen3_vl(tmp_path / "qwen", vocab_texts=instructions(), save_weights=False)
         extra = {"chunk_size": 5, "n_action_steps": 5}
@@ -278,7 +278,7 @@ def test_untrained_routed_checkpoint_has_zero_mds(fetch3, tmp_path, policy_type)
 @pytest.mark.slow
 def test_routing_moves_after_training_on_three_fetch_tasks(tmp_path):
     """About 5 minutes on 2 cores: 150 steps of ``full`` on four episodes of each task."""
-    from lerobot_layerroute.testing import build_tiny_tokenizer
+    from lerobot_layerroute.fixtures import build_tiny_tokenizer
 
     data = tmp_path / "data"
     fetch = {"root": data / "fetch3", "tokenizer": build_tiny_tokenizer(data / "tok", texts=instructions())}

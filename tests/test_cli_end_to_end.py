@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_layerroute.testing import (
+from lerobot_layerroute.fixtures import (
     lerobot_eval_command,
     lerobot_train_command,
     parse_losses,
@@ -48,7 +48,7 @@ class Run:
 
 @pytest.fixture(scope="module")
 def cli_run(tmp_path_factory: pytest.TempPathFactory, tiny_tokenizer_dir: Path) -> Run:
-    from lerobot_layerroute.testing.datasets import record_pusht_dataset
+    from lerobot_layerroute.fixtures.datasets import record_pusht_dataset
 
     tmp = tmp_path_factory.mktemp("cli_e2e")
     dataset_root = tmp / "pusht"

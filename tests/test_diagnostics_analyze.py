@@ -100,7 +100,7 @@ def _analyze_untrained(checkpoint, dataset, out) -> dict:
 
 @pytest.fixture(scope="module")
 def untrained_pi05(tmp_path_factory, synthetic_dataset, tiny_tokenizer_dir):
-    from lerobot_layerroute.testing import save_initial_checkpoint
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
 
     return save_initial_checkpoint(
         tmp_path_factory.mktemp("analyze_untrained_pi05") / "checkpoint",
@@ -136,7 +136,7 @@ def test_untrained_pi05_reads_no_selectivity_per_task(untrained_pi05, synthetic_
 
 
 def test_untrained_starvla_reads_no_selectivity_per_task(synthetic_dataset, tiny_qwen_vl_dir, tmp_path):
-    from lerobot_layerroute.testing import save_initial_checkpoint
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
 
     checkpoint = save_initial_checkpoint(
         tmp_path / "checkpoint",

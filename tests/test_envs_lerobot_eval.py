@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_layerroute.testing import (
+from lerobot_layerroute.fixtures import (
     lerobot_eval_command,
     run_streaming,
     save_initial_checkpoint,
@@ -40,7 +40,7 @@ def checkpoints(
 ) -> dict[str, Path]:
     """One config for the three tasks (not the session's ``fetch_reach_checkpoint``): chunk 4 and
     a 72-token prompt, which Adroit's 39-value state needs."""
-    from lerobot_layerroute.testing.datasets import record_gymnasium_robotics_dataset
+    from lerobot_layerroute.fixtures.datasets import record_gymnasium_robotics_dataset
 
     tmp = tmp_path_factory.mktemp("envs_eval")
     out = {}

@@ -16,7 +16,7 @@ import pytest
 from lerobot.datasets import LeRobotDataset
 
 from lerobot_layerroute.envs.record import main as record_main
-from lerobot_layerroute.testing import (
+from lerobot_layerroute.fixtures import (
     lerobot_eval_command,
     lerobot_train_command,
     run_streaming,

@@ -12,7 +12,7 @@ from lerobot.datasets import LeRobotDataset
 
 from lerobot_layerroute.envs import get_task
 from lerobot_layerroute.envs.record import main
-from lerobot_layerroute.testing import lerobot_train_command, run_streaming, subprocess_env
+from lerobot_layerroute.fixtures import lerobot_train_command, run_streaming, subprocess_env
 
 TASK = "FetchPickAndPlace-v4"
 REPO_ID = "local/fetch_pick"

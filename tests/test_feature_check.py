@@ -19,16 +19,16 @@ from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.lerobot_types import TransitionKey
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_IMAGES, OBS_STATE
 
-from lerobot_layerroute.policies.feature_check import (
-    FEATURE_CHECK_STEP,
-    FeatureCheckProcessorStep,
-    FeatureMismatchError,
-)
-from lerobot_layerroute.testing import (
+from lerobot_layerroute.fixtures import (
     lerobot_eval_command,
     run_streaming,
     save_initial_checkpoint,
     subprocess_env,
+)
+from lerobot_layerroute.policies.feature_check import (
+    FEATURE_CHECK_STEP,
+    FeatureCheckProcessorStep,
+    FeatureMismatchError,
 )
 
 pytestmark = pytest.mark.timeout(600)
@@ -149,7 +149,7 @@ def _pusht_like_dataset(root: Path, state_dim: int) -> str:
     """One episode with pusht's image key and size (``observation.image``, 96x96) but ``state_dim`` states."""
     from lerobot.datasets import LeRobotDataset
 
-    from lerobot_layerroute.testing.datasets import PUSHT_TASK
+    from lerobot_layerroute.fixtures.datasets import PUSHT_TASK
 
     repo_id = "local/pusht_like"
     features = {

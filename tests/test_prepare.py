@@ -1,6 +1,6 @@
 """``lerobot-layerroute-prepare`` on stand-ins of the published v2.0/v2.1 datasets (issue 20).
 
-The stand-ins (:mod:`lerobot_layerroute.testing.published`) are written file by file in the
+The stand-ins (:mod:`lerobot_layerroute.fixtures.published`) are written file by file in the
 published formats: GR00T's GR1 (float64 44-D, ``ego_view`` h264, the prompt in
 ``annotation.human.coarse_action``, ``tasks.jsonl`` index 0 empty, no ``frame_index``), Bridge (four
 AV1 cameras, 5 fps) and Fractal (256x320 at 3 fps). Prepared outputs are loaded with
@@ -23,17 +23,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from lerobot_layerroute.prepare import PrepareConfig, PrepareError, prepare_dataset
-from lerobot_layerroute.prepare.cli import main as prepare_main
-from lerobot_layerroute.prepare.quantiles import REQUIRED_STATS
-from lerobot_layerroute.testing.commands import subprocess_env
-from lerobot_layerroute.testing.published import (
+from lerobot_layerroute.fixtures.commands import subprocess_env
+from lerobot_layerroute.fixtures.published import (
     GR1_DEFAULT_TASK,
     GR1_TASK_COLUMN,
     build_bridge_v20,
     build_fractal_v20,
     build_gr1_v20,
 )
+from lerobot_layerroute.prepare import PrepareConfig, PrepareError, prepare_dataset
+from lerobot_layerroute.prepare.cli import main as prepare_main
+from lerobot_layerroute.prepare.quantiles import REQUIRED_STATS
 
 REPO = Path(__file__).resolve().parents[1]
 BRIDGE_IMAGE_0 = "observation.images.image_0"

@@ -6,8 +6,8 @@ import logging
 
 import pi05_utils
 
+from lerobot_layerroute.fixtures import lerobot_train_command, run_streaming, subprocess_env
 from lerobot_layerroute.logs import IMPORT_UTILS_LOGGER, TORCHCODEC_FALLBACK, TorchcodecFallbackFilter
-from lerobot_layerroute.testing import lerobot_train_command, run_streaming, subprocess_env
 
 #: What LeRobot 0.6.1 logs when torchcodec cannot load FFmpeg (shortened; the real one is ~100 lines).
 LEROBOT_FALLBACK = (

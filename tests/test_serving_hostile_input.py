@@ -25,7 +25,7 @@ pytestmark = pytest.mark.timeout(900)
 @pytest.fixture(scope="module")
 def server(tmp_path_factory, fetch_reach_dataset, fetch_tokenizer_dir):
     """The FetchReach checkpoint's architecture with one denoising step, so fuzzing stays cheap."""
-    from lerobot_layerroute.testing import save_initial_checkpoint
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
 
     checkpoint = save_initial_checkpoint(
         tmp_path_factory.mktemp("hostile") / "checkpoint",

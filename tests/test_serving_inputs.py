@@ -19,8 +19,8 @@ TOP, WRIST = "observation.images.top", "observation.images.wrist"
 @pytest.fixture(scope="module")
 def tiny56(tmp_path_factory, tiny_tokenizer_dir):
     """An untrained pi05_layerroute with two 56x56 cameras, an 8-D state and a 7-D action (LIBERO-like)."""
-    from lerobot_layerroute.testing import save_initial_checkpoint
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     root = tmp_path_factory.mktemp("inputs56") / "data"
     make_synthetic_dataset(

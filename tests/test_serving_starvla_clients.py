@@ -1,6 +1,6 @@
 """StarVLA's own evaluator clients against ``lerobot-layerroute-serve --protocol starvla`` (issue 21).
 
-The clients (``lerobot_layerroute.testing.starvla_clients``) are written from StarVLA's code, not from
+The clients (``lerobot_layerroute.fixtures.starvla_clients``) are written from StarVLA's code, not from
 this server's: SimplerEnv's ``ModelClient.step`` for ``widowx_bridge`` / ``google_robot`` and
 RoboCasa-GR1's ``PolicyWarper.step``. The server is a subprocess started as the README says
 (no ``--profile``, no ``--norm-source``; ``--seed`` so answers compare exactly); the final
@@ -30,8 +30,8 @@ from mixture_utils import MixtureDatasets, train_args
 from serving_protocol_utils import SEED
 from serving_utils import ServerProcess
 
+from lerobot_layerroute.fixtures.starvla_clients import ModelClient, PolicyWarper, WebsocketClientPolicy
 from lerobot_layerroute.serving import msgpack_numpy
-from lerobot_layerroute.testing.starvla_clients import ModelClient, PolicyWarper, WebsocketClientPolicy
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -64,7 +64,7 @@ def minmax_unnormalise(y: np.ndarray, stats: dict[str, np.ndarray], eps: float =
 @pytest.fixture(scope="module")
 def simpler(tmp_path_factory, tiny_qwen_vl_dir):
     """(checkpoint, {group: action stats}) of the two-group stateless SimplerEnv mixture."""
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
     from lerobot_layerroute.training import Trainer
     from lerobot_layerroute.training.cli import parse_config, prepare_resume_args
 
@@ -268,8 +268,8 @@ def test_two_policies_of_one_mixture_each_unnormalise_with_their_own(simpler, tm
 # ---------------------------------------------------------------------------- RoboCasa-GR1
 @pytest.fixture(scope="module")
 def gr1_checkpoint(tmp_path_factory, tiny_qwen_vl_dir) -> Path:
-    from lerobot_layerroute.testing import save_initial_checkpoint
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures import save_initial_checkpoint
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     base = tmp_path_factory.mktemp("gr1")
     make_synthetic_dataset(

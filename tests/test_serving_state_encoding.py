@@ -1,6 +1,6 @@
 """``--state-encoding sincos``: StarVLA's RoboCasa-GR1 client state for a checkpoint of raw joints.
 
-StarVLA's ``PolicyWarper`` (``lerobot_layerroute.testing.starvla_clients``) sends per part the sine
+StarVLA's ``PolicyWarper`` (``lerobot_layerroute.fixtures.starvla_clients``) sends per part the sine
 and cosine of left_arm, right_arm, left_hand, right_hand, waist; pi05_layerroute's GR1 checkpoint
 selects those 29 raw joints out of the 44-value state. The server decodes the 58 values back into
 the 44 slots the checkpoint's preprocessor takes (the others 0), and refuses what is no such encoding.
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from lerobot.configs import FeatureType, PolicyFeature
 
+from lerobot_layerroute.fixtures.starvla_clients import PolicyWarper
 from lerobot_layerroute.policies.observation_transforms import GR1_ARMS_WAIST_SLICES, STATE_SELECT
 from lerobot_layerroute.policies.pi05_layerroute.configuration_pi05_layerroute import PI05LayerRouteConfig
 from lerobot_layerroute.serving.inputs import InputOptions
 from lerobot_layerroute.serving.policy import MalformedObservationError, StateDecoder
-from lerobot_layerroute.testing.starvla_clients import PolicyWarper
 
 PARTS = {"left_arm": 7, "right_arm": 7, "left_hand": 6, "right_hand": 6, "waist": 3}
 

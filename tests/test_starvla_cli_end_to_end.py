@@ -23,7 +23,7 @@ def _run(cmd: list[str], timeout: int) -> subprocess.CompletedProcess:
 
 @pytest.mark.timeout(600)
 def test_lerobot_train_then_eval_starvla_on_pusht(tmp_path: Path, tiny_qwen_vl_dir: Path):
-    from lerobot_layerroute.testing.datasets import record_pusht_dataset
+    from lerobot_layerroute.fixtures.datasets import record_pusht_dataset
 
     dataset = tmp_path / "pusht"
     record_pusht_dataset(dataset, repo_id="local/pusht", num_episodes=2, max_steps=30, seed=0)

@@ -1,6 +1,6 @@
 """The StarVLA-pi VLM wrapper (``starvla_layerroute.vlm``) on tiny offline Qwen-VL checkpoints.
 
-The checkpoints are written by :mod:`lerobot_layerroute.testing.qwen_vl` (random weights,
+The checkpoints are written by :mod:`lerobot_layerroute.fixtures.qwen_vl` (random weights,
 local tokenizer, no download). Checked here: offline loading, StarVLA-style inputs (one
 image placeholder per view, then the instruction), the cached states' shapes, the
 "after layer n" = ``hidden_states[n + 1]`` rule (with forward hooks on the decoder
@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from lerobot_layerroute.testing.qwen_vl import (
+from lerobot_layerroute.fixtures.qwen_vl import (
     IMAGE_PAD,
     PAD,
     VIDEO_PAD,

@@ -157,7 +157,7 @@ def test_an_empty_task_is_refused_naming_the_source_and_file(mixture_datasets, t
 
 # ------------------------------------------------------------------ cameras and task_from
 def test_cameras_keep_list_drops_the_others_before_renaming(tmp_path, tiny_tokenizer_dir, mixture_datasets):
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     root = tmp_path / "two_cams"
     make_synthetic_dataset(
@@ -258,7 +258,7 @@ def test_task_from_takes_the_frames_task_from_an_annotation_column(
 @pytest.fixture(scope="module")
 def grouped(tmp_path_factory, mixture_datasets):
     """Two extra sources of one space (state 6, action 4, camera front: source a's) for a group."""
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     base = tmp_path_factory.mktemp("grouped")
     for name, scale, offset, seed in (("t1", 2.0, 1.0, 21), ("t2", 0.5, -2.0, 22)):

@@ -202,7 +202,7 @@ def train_paper_script(script: Path, tmp_path: Path, flags: list[str], **env: st
 @pytest.fixture(scope="module")
 def gr1_mixture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """Two GR1-like LeRobot v3 datasets (44-D state and action, an ego_view camera) and their mixture."""
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     base = tmp_path_factory.mktemp("gr1")
     lines = ["name: gr1_test", "sources:"]

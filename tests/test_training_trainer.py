@@ -169,7 +169,7 @@ def test_pretrained_model_loads_the_way_lerobot_eval_loads_it(runs, synthetic_da
 def test_periodic_heldout_evaluation_is_logged(tmp_path, tiny_tokenizer_dir):
     from types import SimpleNamespace
 
-    from lerobot_layerroute.testing.datasets import make_synthetic_dataset
+    from lerobot_layerroute.fixtures.datasets import make_synthetic_dataset
 
     root = tmp_path / "four_episodes"
     make_synthetic_dataset(root, repo_id="local/four", num_episodes=4, frames_per_episode=8)
@@ -188,8 +188,8 @@ def test_checkpoint_evaluates_with_lerobot_eval_on_pusht(tmp_path, tiny_tokenize
     """The saved pretrained_model runs under the unmodified ``lerobot-eval --policy.path``."""
     from types import SimpleNamespace
 
-    from lerobot_layerroute.testing import lerobot_eval_command, run_streaming, subprocess_env
-    from lerobot_layerroute.testing.datasets import record_pusht_dataset
+    from lerobot_layerroute.fixtures import lerobot_eval_command, run_streaming, subprocess_env
+    from lerobot_layerroute.fixtures.datasets import record_pusht_dataset
 
     record_pusht_dataset(tmp_path / "pusht", repo_id="local/pusht", num_episodes=2, max_steps=20, seed=0)
     dataset = SimpleNamespace(repo_id="local/pusht", root=tmp_path / "pusht")

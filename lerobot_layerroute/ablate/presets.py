@@ -130,11 +130,11 @@ def prepare(cfg: AblateConfig, env: dict[str, str], log) -> None:
         if tok.exists():
             shutil.rmtree(tok)
         if cfg.policy.startswith("starvla"):
-            from lerobot_layerroute.testing import build_tiny_qwen3_vl
+            from lerobot_layerroute.fixtures import build_tiny_qwen3_vl
 
             build_tiny_qwen3_vl(tok, vocab_texts=instructions(), save_weights=False)
         else:
-            from lerobot_layerroute.testing import build_tiny_tokenizer
+            from lerobot_layerroute.fixtures import build_tiny_tokenizer
 
             build_tiny_tokenizer(tok, texts=instructions())
     root = Path(cfg.dataset.root) if cfg.dataset.root is not None else None

@@ -187,9 +187,9 @@ def starvla_full_vlm_dir(workdir: Path) -> Path:
     the tokenizer is a small WordPiece one with the Qwen-VL special tokens (ids < vocab)."""
     from transformers import AutoProcessor
 
+    from lerobot_layerroute.fixtures import qwen_vl
     from lerobot_layerroute.policies.starvla_layerroute.backbone import qwen3_vl_config
     from lerobot_layerroute.policies.starvla_layerroute.presets import STARVLA_PRESETS
-    from lerobot_layerroute.testing import qwen_vl
 
     out = workdir / "qwen3_vl_4b_random"
     if (out / "config.json").exists():

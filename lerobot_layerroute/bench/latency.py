@@ -116,7 +116,7 @@ def _features(spec: dict[str, tuple[tuple[int, ...], str]]):
 
 def tiny_processor(kind: str, workdir: Path) -> Path:
     """A local processor directory of ``kind`` (a policy's ``TINY_PROCESSOR``) for its tiny preset."""
-    from lerobot_layerroute.testing import build_tiny_qwen2_5_vl, build_tiny_qwen3_vl
+    from lerobot_layerroute.fixtures import build_tiny_qwen2_5_vl, build_tiny_qwen3_vl
 
     builders = {"qwen3_vl": build_tiny_qwen3_vl, "qwen2_5_vl": build_tiny_qwen2_5_vl}
     if kind not in builders:

@@ -31,7 +31,7 @@ NUM_STEPS = 4
 STATE_DIM = ACTION_DIM = 7
 NUM_VIEWS = 2
 #: The tiny preset reads its Qwen-VL processor from a local directory (``tokenizer_name``):
-#: the bench writes one of this kind (``lerobot_layerroute.testing.build_tiny_qwen3_vl``).
+#: the bench writes one of this kind (``lerobot_layerroute.fixtures.build_tiny_qwen3_vl``).
 TINY_PROCESSOR = "qwen3_vl"
 
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import torch
 
-from lerobot_layerroute.testing.tokenizer import MAX_VOCAB, build_tiny_tokenizer, pi05_prompt
+from lerobot_layerroute.fixtures.tokenizer import MAX_VOCAB, build_tiny_tokenizer, pi05_prompt
 
 
 def test_tiny_tokenizer_loads_offline_and_keeps_state_bins_whole(tiny_tokenizer_dir):
