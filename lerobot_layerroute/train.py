@@ -82,6 +82,8 @@ def plan_memory(cfg: TrainConfig, plan: StrategyPlan) -> dict[str, Any] | None:
         "mixed_precision": plan.mixed_precision,
         "reduce_bucket_size": int(float(zero.get("reduce_bucket_size", REDUCE_BUCKET_SIZE))),
         "overlap_comm": bool(zero.get("overlap_comm", True)),
+        "gradient_as_bucket_view": bool(cfg.trainer.ddp_gradient_as_bucket_view),
+        "adamw_implementation": cfg.trainer.adamw_implementation,
     }
     key = (policy, *sorted(settings.items()))
     if key not in _PLANS:

@@ -3,13 +3,15 @@
 # and paper_run, which holds the settings of every paper run.
 #
 #   layerroute_launch RECIPE ARG...
-#     runs  accelerate launch --config_file recipes/RECIPE $ACCELERATE_ARGS \
+#     runs  lerobot-layerroute-launch --config_file recipes/RECIPE $ACCELERATE_ARGS \
 #             -m lerobot_layerroute.train --trainer.recipe=recipes/RECIPE ARG...
 #     The trainer reads the same recipe to check the batch arithmetic and the world size.
+#     lerobot-layerroute-launch is `accelerate launch` (same flags) whose exit status is the
+#     ranks' (README "Exit statuses"); plain `accelerate launch` reports every failure as 1.
 #
 #   --dry-run among the ARGs: resolve and print the configuration in this one process
 #     (JSON on stdout), launch nothing.
-#   Environment: PYTHON (default: python), ACCELERATE (default: accelerate),
+#   Environment: PYTHON (default: python), LAUNCHER (default: lerobot-layerroute-launch),
 #     ACCELERATE_ARGS (extra launcher flags, e.g. "--machine_rank 1 --main_process_ip HOST"),
 #     LAYERROUTE_PRINT_CMD=1 (print the command, one word per line, instead of running it).
 RECIPES_DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -23,7 +25,7 @@ layerroute_launch() {
     cmd=("${PYTHON:-python}" -m lerobot_layerroute.train "--trainer.recipe=$recipe" "$@")
   else
     # shellcheck disable=SC2206  # ACCELERATE_ARGS is a list of words on purpose
-    cmd=("${ACCELERATE:-accelerate}" launch --config_file "$recipe" ${ACCELERATE_ARGS:-}
+    cmd=("${LAUNCHER:-lerobot-layerroute-launch}" --config_file "$recipe" ${ACCELERATE_ARGS:-}
          -m lerobot_layerroute.train "--trainer.recipe=$recipe" "$@")
   fi
   if [[ -n "${LAYERROUTE_PRINT_CMD:-}" ]]; then
@@ -76,7 +78,10 @@ paper_run() {
     pi05_layerroute)
       recipe=accelerate/ddp_8gpu.yaml
       local base="${PRETRAINED_PATH-lerobot/pi05_base}"
-      policy_args=(${base:+"--policy.pretrained_path=$base"} --policy.gradient_checkpointing=true) ;;
+      # DDP's buckets hold the gradients and AdamW runs fused: the same training, 69 GiB planned
+      # per GPU instead of 81.7 GiB, so micro-batch 32 fits 80 GB GPUs (issue 23; bench memory).
+      policy_args=(${base:+"--policy.pretrained_path=$base"} --policy.gradient_checkpointing=true
+                   --trainer.ddp_gradient_as_bucket_view=true --trainer.adamw_implementation=fused) ;;
     starvla_layerroute)
       recipe=accelerate/deepspeed_zero2_8gpu.yaml
       policy_args=() ;;

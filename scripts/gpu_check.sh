@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# One prepared GPU check of both policies (lerobot_layerroute.bench.gpu_check): full size,
-# random weights, bf16; latency (eager / --compile / CUDA graphs, and LeRobot's own pi05),
-# one training step at the memory planner's largest micro-batch; one JSON file.
+# One prepared GPU check of both policies (scripts/gpu_check.py): full size, random weights,
+# bf16; latency of the whole sampling (eager / compile_sampling / compile_sampling with CUDA
+# graphs, and LeRobot's own pi05: the paper's Table 10 row), one training step at the memory
+# planner's largest micro-batch; one JSON file.
 #
 #   scripts/gpu_check.sh [--device cuda|cpu] [--preset full|tiny] [--out outputs/gpu_check.json]
 #                        [--warmup 50 --iters 100] [--budget-s 440] [--phases pi05:eager,...]
@@ -19,4 +20,4 @@ fi
 export HF_HUB_OFFLINE="${HF_HUB_OFFLINE:-1}" HF_DATASETS_OFFLINE="${HF_DATASETS_OFFLINE:-1}"
 export PYTHONPATH="$repo${PYTHONPATH:+:$PYTHONPATH}"
 exec timeout --signal=TERM --kill-after=10 "${GPU_CHECK_LIMIT_S:-470}" \
-  "$PYTHON" -m lerobot_layerroute.bench.gpu_check "$@"
+  "$PYTHON" "$repo/scripts/gpu_check.py" "$@"

@@ -89,7 +89,7 @@ def _env(extra: dict[str, str] | None = None) -> dict[str, str]:
         TORCH_EXTENSIONS_DIR=env.get("TORCH_EXTENSIONS_DIR", str(REPO / ".torch_extensions")),
         PATH=f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}",
         PYTHON=sys.executable,
-        ACCELERATE=str(Path(sys.executable).parent / "accelerate"),
+        LAUNCHER=str(Path(sys.executable).parent / "lerobot-layerroute-launch"),
     )
     env.pop("ACCELERATE_USE_CPU", None)
     env.update(extra or {})

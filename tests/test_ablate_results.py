@@ -204,6 +204,7 @@ def test_study_writes_the_table_csv_and_json(tmp_path, fake_tools, capsys):
     assert "[ablate] 32 command(s) run" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_resuming_runs_only_what_is_missing(tmp_path, fake_tools, capsys):
     out = tmp_path / "study"
     assert main(study_args(out)) == 0

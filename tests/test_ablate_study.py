@@ -103,6 +103,7 @@ def ci_study(fetch3):
     return {"out": out, "args": args, "stdout": buf.getvalue()}
 
 
+@pytest.mark.slow
 def test_ci_study_writes_the_table_csv_and_json(ci_study):
     res = ci_study["out"] / "custom"
     results = json.loads((res / "results.json").read_text())
@@ -205,6 +206,7 @@ def _train_in_process(fetch3, out: Path, seed: int, *extra: str) -> dict[int, st
     return read_digests(run.train_dir)
 
 
+@pytest.mark.slow
 def test_seeds_change_the_data_order_without_a_data_seed(fetch3, tmp_path):
     """The trainer seeds the data order from --seed (the paper's independent runs): the digests
     of two seeds of one variant differ, which also shows the digest check is not vacuous."""
@@ -214,6 +216,7 @@ def test_seeds_change_the_data_order_without_a_data_seed(fetch3, tmp_path):
     assert first != second
 
 
+@pytest.mark.slow
 def test_two_seeds_share_the_data_order_with_a_data_seed(fetch3, tmp_path):
     first = _train_in_process(fetch3, tmp_path / "a", 7, "--data_seed=0")
     second = _train_in_process(fetch3, tmp_path / "b", 8, "--data_seed=0")
@@ -241,6 +244,7 @@ def _analyse(checkpoint: Path, fetch3, out: Path) -> dict:
     return routing_summary(out / "analysis" / "routing_report.json")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("policy_type", ["pi05_layerroute", "starvla_layerroute"])
 def test_untrained_routed_checkpoint_has_zero_mds(fetch3, tmp_path, policy_type):
     """At initialisation every router is uniform: no change of MDS, no JS between the tasks."""

@@ -28,6 +28,7 @@ def test_bench_params_prints_one_line_per_variant(capsys):
     assert rows[0]["added"] == 0 and rows[2]["added"] > rows[1]["added"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("policy", "goal"), [("pi05", 1.12), ("starvla", 1.01)])
 def test_bench_flops_routed_inference_within_goal(capsys, policy, goal):
     rows = {r["variant"]: r for r in _rows(capsys, ["flops", "--policy", policy])}
@@ -44,6 +45,7 @@ def test_bench_flops_routed_inference_within_goal(capsys, policy, goal):
     assert rows["static"]["train_step_ops"] < rows["full"]["train_step_ops"]
 
 
+@pytest.mark.slow
 def test_pi05_inference_cache_cuts_the_adapter_flops(capsys):
     before = {r["variant"]: r for r in _rows(capsys, ["flops", "--policy", "pi05", "--no-inference-cache"])}
     after = {r["variant"]: r for r in _rows(capsys, ["flops", "--policy", "pi05"])}

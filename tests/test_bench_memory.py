@@ -151,3 +151,46 @@ def test_full_size_parameters_are_the_parameter_count(policy, strategy, size, ca
         assert plan.peak_phase == "backward"
         master_and_moments = 12 * (o.base + o.added) / plan.world_size
         assert plan.optimizer == pytest.approx(master_and_moments, rel=0.01)
+
+
+@pytest.mark.parametrize(
+    ("policy", "bucket_view", "adamw"),
+    [("pi05", True, "fused"), ("starvla", True, "for_loop")],
+    ids=["pi05-view-fused", "starvla-view-for_loop"],
+)
+def test_plan_agrees_under_ddp_settings(policy, bucket_view, adamw, capsys):
+    """DDP (2 ranks) with and without ``gradient_as_bucket_view`` and each AdamW implementation:
+    the plan still agrees with a real step, and says which settings it planned (issue 23)."""
+    with capsys.disabled():
+        planned, _ = _agreement(
+            policy,
+            "tiny",
+            2,
+            False,
+            world_size=2,
+            gradient_as_bucket_view=bucket_view,
+            adamw_implementation=adamw,
+        )
+    assert planned.gradient_as_bucket_view is bucket_view and planned.adamw_implementation == adamw
+
+
+def test_bucket_view_and_fused_adamw_save_what_they_hold():
+    """``gradient_as_bucket_view``: DDP's buckets are the gradients, not a second copy of them;
+    fused AdamW: no foreach temporaries. Where the optimizer step is the peak, each saves its
+    part (a real step agrees: :func:`test_plan_agrees_under_ddp_settings`)."""
+    settings = {"micro_batch": 1, "world_size": 2, "gradient_checkpointing": True}
+    plans = {
+        (view, adamw): plan_training(
+            "pi05", "tiny", gradient_as_bucket_view=view, adamw_implementation=adamw, **settings
+        )
+        for view in (False, True)
+        for adamw in ("foreach", "fused")
+    }
+    copy, view = plans[False, "foreach"], plans[True, "foreach"]
+    flat = copy.communication
+    assert flat > 0 and view.communication == 0
+    assert view.gradients == flat >= copy.gradients  # the buckets are every trainable parameter's gradient
+    assert plans[True, "fused"].peak <= view.peak and plans[False, "fused"].peak <= copy.peak
+    assert plans[True, "fused"].peak < copy.peak
+    if copy.peak_phase == "optimizer":  # both gradients and buckets are alive: one copy saved
+        assert copy.peak - view.peak >= flat - copy.gradients

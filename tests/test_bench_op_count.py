@@ -50,3 +50,23 @@ def test_attention_counts_once_on_every_device():
             q.mul(2)
         counts.append(dict(mode.counts))
     assert counts[0] == counts[1] == {"scaled_dot_product_attention": 1, "mul": 1}
+
+
+def test_attention_output_takes_the_fused_kernels_layout():
+    """After attention on a transposed query (the usual head split), merging the heads is a view
+    on the CPU; the count on ``meta`` agrees (no copy counted)."""
+    counts = []
+    for device in ("cpu", "meta"):
+        x = torch.randn(1, 6, 8, device=device)
+        k, v = (torch.randn(1, 2, 5, 4, device=device) for _ in range(2))
+        with OpCounterMode() as mode:
+            q = x.view(1, 6, 2, 4).transpose(1, 2)
+            out = F.scaled_dot_product_attention(q, k, v)
+            out.transpose(1, 2).reshape(1, 6, 8)
+        counts.append(dict(mode.counts))
+    assert counts[0] == counts[1] == {"scaled_dot_product_attention": 1}
+    # A contiguous query gives a contiguous output: merging the heads is then a copy everywhere.
+    q = torch.randn(1, 2, 6, 4, device="meta")
+    with OpCounterMode() as mode:
+        F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(1, 6, 8)
+    assert mode.counts == {"scaled_dot_product_attention": 1, "clone": 1}

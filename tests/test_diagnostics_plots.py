@@ -98,3 +98,69 @@ def test_pi05_report_plots(tmp_path: Path) -> None:
     # Fixed-K deficits and the JS at initialisation are drawn next to the headline values.
     assert not rep.full_support and rep.mds_at_init > 0
     _check_png(plot_site_diagnostics(rep, tmp_path / "pi05_sites.png", dpi=80), (400, 480), (360, 440))
+
+
+def _unavailable_cells_from_the_memory_rule(stored: tuple[int, ...], depth: int) -> set[tuple[int, int]]:
+    """(slot, bin) cells no site of the bin can read, from the online causal memory rule alone.
+
+    Site ``s`` reads the candidates of :func:`online_causal_boundaries`; boundary ``h`` lies in
+    slot ``k``, the first stored layer whose output (``hidden_states[b + 1]``) is at or after it.
+    Bins are six consecutive groups of sites (three each for 18 layers).
+    """
+    from lerobot_layerroute.routing.memory import online_causal_boundaries
+
+    per_bin = depth // 6
+    readable: dict[int, set[int]] = {j: set() for j in range(6)}
+    for s in range(depth):
+        for h in online_causal_boundaries(list(stored), s):
+            readable[s // per_bin].add(next(k for k, b in enumerate(stored) if h <= b + 1))
+    return {(k, j) for j in range(6) for k in range(6) if k not in readable[j]}
+
+
+def test_pi05_heatmap_marks_exactly_the_unavailable_cells(tmp_path: Path) -> None:
+    """Issue 22: cells a pi0.5 bin cannot read (V2-V6 for E1, ...) are n/a / NaN, not a measured 0.00."""
+    import json
+
+    from matplotlib.figure import Figure
+
+    from lerobot_layerroute.diagnostics.plots import UNAVAILABLE_LABEL, draw_heatmap
+
+    expected = _unavailable_cells_from_the_memory_rule(PI05_STORED_LAYERS, 18)
+    assert (1, 0) in expected and (5, 0) in expected and (0, 0) not in expected  # E1 reads V1 only
+    assert not any(j == 5 for _, j in expected)  # L2 reads every slot
+    slots = pi05_site_slots(PI05_STORED_LAYERS, 18)
+    rng = np.random.default_rng(1)
+    weights = {u: {s: rng.dirichlet(np.ones(len(slots[s])), size=3) for s in range(18)} for u in ("a", "b")}
+    rep = aggregate_routing(weights, pi05_layout(PI05_STORED_LAYERS, 18))
+
+    for suite in (None, "a"):
+        heat = rep.heatmap(suite)
+        assert {(int(k), int(j)) for k, j in zip(*np.nonzero(np.isnan(heat)))} == expected
+        measured = ~np.isnan(heat)
+        np.testing.assert_allclose(heat[measured], rep.matrix(suite)[measured])
+        assert np.all(rep.matrix(suite)[np.isnan(heat)] == 0.0)  # what used to be drawn as 0.00
+
+    fig = Figure()
+    ax = fig.add_subplot(1, 1, 1)
+    draw_heatmap(ax, rep.heatmap(), rep.bin_names, rep.slot_names, vmax=1.0)
+    labelled = {
+        (round(t.get_position()[1]), round(t.get_position()[0]))
+        for t in ax.texts
+        if t.get_text() == UNAVAILABLE_LABEL
+    }
+    values = [t.get_text() for t in ax.texts if t.get_text() != UNAVAILABLE_LABEL]
+    assert labelled == expected and len(values) == 36 - len(expected)
+    assert len([p for p in ax.patches if p.get_hatch()]) == len(expected)
+
+    data = rep.to_dict()
+    cells = data["heatmap"]
+    assert {(k, j) for k in range(6) for j in range(6) if cells[k][j] is None} == expected
+    json.dumps(data, allow_nan=False)  # None, not NaN, in the JSON
+    rows = [line.split(",") for line in rep.heatmap_csv().splitlines()]
+    assert rows[0] == ["slot", *rep.bin_names] and [r[0] for r in rows[1:]] == rep.slot_names
+    assert {(k, j) for k, r in enumerate(rows[1:]) for j, v in enumerate(r[1:]) if v == "nan"} == expected
+    _check_png(plot_routing_heatmap(rep, tmp_path / "pi05_na.png", dpi=60), (300, 420), (200, 280))
+
+
+def test_starvla_heatmap_has_no_unavailable_cells(report) -> None:
+    assert not np.isnan(report.heatmap()).any() and report.availability().all()

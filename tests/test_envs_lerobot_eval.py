@@ -78,7 +78,11 @@ def _eval(checkpoint: Path, out: Path, task: str) -> tuple[int, str]:
     return run_streaming(cmd, env=subprocess_env(), timeout=EVAL_TIMEOUT_S, echo=False)
 
 
-@pytest.mark.parametrize("task", list(TASKS))
+#: FetchReach in `make test`; the other two tasks in `make test-all`.
+EVAL_TASKS = [t if t == "FetchReach-v4" else pytest.param(t, marks=pytest.mark.slow) for t in TASKS]
+
+
+@pytest.mark.parametrize("task", EVAL_TASKS)
 def test_lerobot_eval_writes_eval_info(checkpoints, tmp_path, task):
     rc, output = _eval(checkpoints[task], tmp_path / "eval", task)
     assert rc == 0, output[-6000:]

@@ -37,6 +37,7 @@ def test_offline_libero_without_assets_is_one_clear_error(libero_assets, tmp_pat
     assert "--env.type=libero could not load a file it needs" in err and "assets" in err
 
 
+@pytest.mark.slow
 def test_random_libero_frames_have_lerobot_eval_features(libero_assets, tmp_path: Path):
     if not libero_assets:
         pytest.skip("LIBERO's scene assets come from the Hugging Face Hub at first use (offline here)")

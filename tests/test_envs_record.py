@@ -70,6 +70,7 @@ def test_recorded_dataset_loads_with_lerobot_dataset(recorded: Path):
     assert np.all(np.asarray(goal["q99"])[25:28] > np.asarray(goal["q01"])[25:28])
 
 
+@pytest.mark.slow
 def test_recorded_dataset_trains_with_lerobot_train(
     recorded: Path, tmp_path: Path, fetch_tokenizer_dir: Path
 ):

@@ -173,6 +173,7 @@ def _pusht_like_dataset(root: Path, state_dim: int) -> str:
     return repo_id
 
 
+@pytest.mark.slow
 def test_lerobot_eval_on_a_lerobot_env_stops_before_the_first_step(tiny_tokenizer_dir, tmp_path):
     """pusht gives a 2-D state; the checkpoint was trained on 5 values with the same camera key."""
     root = tmp_path / "data"

@@ -4,6 +4,7 @@ training step per variant with its step ratio, and the budget guard."""
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -13,10 +14,19 @@ from types import SimpleNamespace
 
 import pytest
 
-from lerobot_layerroute.bench import gpu_check
-
 REPO = Path(__file__).resolve().parents[1]
 SCRIPT = REPO / "scripts" / "gpu_check.sh"
+
+
+def _load_tool():
+    """``scripts/gpu_check.py`` (a tool, not a package module), imported from its file."""
+    spec = importlib.util.spec_from_file_location("gpu_check", REPO / "scripts" / "gpu_check.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+gpu_check = _load_tool()
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +57,7 @@ def _ratios_consistent(rows: list[dict], reference: str) -> None:
         )
 
 
+@pytest.mark.slow
 def test_cpu_check_latency_rows(cpu_report):
     settings = cpu_report["settings"]
     assert settings["device"] == "cpu" and settings["preset"] == "tiny" and settings["dtype"] == "float32"
@@ -70,6 +81,7 @@ def test_cpu_check_latency_rows(cpu_report):
             assert not any(k.endswith("_to_lerobot") for r in rows for k in r)
 
 
+@pytest.mark.slow
 def test_cpu_check_skips_the_compiled_modes_with_reasons(cpu_report):
     skipped = {s["phase"]: s["reason"] for s in cpu_report["skipped"]}
     for policy in ("pi05", "starvla"):
@@ -81,6 +93,7 @@ def test_cpu_check_skips_the_compiled_modes_with_reasons(cpu_report):
     assert cpu_report["elapsed_s"] < cpu_report["settings"]["budget_s"]
 
 
+@pytest.mark.slow
 def test_cpu_check_training_step(cpu_report):
     for policy in ("pi05", "starvla"):
         train = cpu_report["training"][policy]
@@ -121,6 +134,7 @@ def test_budget_guard_skips_what_does_not_fit(tmp_path, capsys):
     assert report["training"]["pi05"]["status"] == "skipped" and report["complete"] is False
 
 
+@pytest.mark.slow
 def test_bf16_path_on_cpu(tmp_path):
     """StarVLA's bf16 inference (bf16 weights, float32 LayerRoute, autocast) runs on a CPU too."""
     out = tmp_path / "bf16.json"

@@ -275,6 +275,7 @@ def test_bfloat16_keeps_routing_statistics_in_float32():
     assert site.router.q_proj.weight.grad is not None
 
 
+@pytest.mark.slow
 def test_repeated_batch_loss_falls():
     """Same batch, same flow-matching noise and time: the loss must go down."""
     policy = tiny_policy()
@@ -319,6 +320,7 @@ def test_inference_cache_gives_the_direct_computation(route, pad_tokens):
     assert_same_routing(cached_rec.passes, direct_rec.passes, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_compiled_denoise_step_gives_the_eager_actions():
     """compile_denoise_step: torch.compile of the Euler step, same actions (float rounding)."""
     from lerobot_layerroute.policies import common
@@ -348,3 +350,20 @@ def test_lerobot_compile_model_flag_is_honoured_at_the_tiny_preset():
             assert getattr(getattr(model, name), "_torchdynamo_orig_callable", None) is not None, name
     finally:
         torch.set_float32_matmul_precision(previous)
+
+
+@pytest.mark.slow
+def test_compiled_sampling_gives_the_eager_actions():
+    """compile_sampling (issue 23): the prefix pass and the whole Euler loop compiled, same actions."""
+    from lerobot_layerroute.policies import common
+
+    policy = tiny_policy()
+    randomize_routing(policy)
+    inputs = model_inputs(policy, make_batch(pad_tokens=2))
+    noise, _ = _noise_and_time(2, policy.config)
+    eager = policy.model.sample_actions(*inputs, noise=noise.clone())
+    policy.config.compile_sampling = True
+    policy.config.compile_mode = "default"
+    compiled = policy.model.sample_actions(*inputs, noise=noise.clone())
+    assert (type(policy.model), "integrate", "default") in common._COMPILED
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)

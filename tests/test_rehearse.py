@@ -13,10 +13,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 REPO = Path(__file__).resolve().parent.parent
 TIMEOUT_S = 2400
 
 
+@pytest.mark.slow
 def test_every_paper_run_rehearses_end_to_end(tmp_path: Path):
     out = tmp_path / "rehearse"
     proc = subprocess.run(

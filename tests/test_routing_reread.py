@@ -205,3 +205,38 @@ def test_read_from_memory_has_the_gradients_of_forward():
         grads.append([x.grad.clone() for x in (*states, current)] + params)
     for g_read, g_fwd in zip(*grads, strict=True):
         torch.testing.assert_close(g_read, g_fwd, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_buffered_memory_reads_what_forward_reads(dtype):
+    """Issue 23: the inference buffer (RMSNorm's scale folded into the query) gives forward's numbers."""
+    from lerobot_layerroute.routing import ActionMemory, folded_queries
+
+    torch.manual_seed(3)
+    rereads = [ActionStateReread(16, init_std=0.5) for _ in range(3)]
+    with torch.no_grad():
+        for r in rereads:
+            r.norm.weight.uniform_(0.5, 1.5)
+    states = [torch.randn(2, 5, 16).to(dtype) * s for s in (0.01, 1.0, 30.0)]
+    queries = folded_queries(rereads)
+    assert queries.shape == (3, 16) and queries.dtype == torch.float32
+    memory = ActionMemory(capacity=len(states))
+    assert len(memory) == 0 and memory.stacked is None
+    with torch.no_grad():
+        for site, reread in enumerate(rereads):
+            memory.append(states[site])
+            current = torch.randn(2, 5, 16).to(dtype)
+            a_buf, rho_buf = reread.read(memory, current, queries[site])
+            a_fwd, rho_fwd = reread([*states[: site + 1], current])
+            assert a_buf.dtype == dtype and rho_buf.shape == (2, 5, site + 2)
+            torch.testing.assert_close(rho_buf, rho_fwd, rtol=1e-5, atol=1e-6)
+            tol = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 0.02, "atol": 0.1}
+            torch.testing.assert_close(a_buf.float(), a_fwd.float(), **tol)
+            # Without a precomputed query the site folds its own.
+            torch.testing.assert_close(reread.read(memory, current)[1], rho_buf)
+        assert len(memory) == 3
+        torch.testing.assert_close(memory.stacked, torch.stack(states, dim=2).float())
+        with pytest.raises(ValueError, match="holds 3 states"):
+            memory.append(states[0])
+    with pytest.raises(RuntimeError, match="no snapshots"):
+        memory.snapshot()

@@ -130,6 +130,7 @@ def server(fetch_reach_checkpoint):
     print(srv.output()[-3000:])
 
 
+@pytest.mark.slow
 def test_sharded_evaluation_gets_the_in_process_actions(server, fetch_reach_checkpoint, tmp_path):
     from lerobot_layerroute.serving import ServedPolicy
 

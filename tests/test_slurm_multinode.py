@@ -60,8 +60,8 @@ def test_dry_run_resolves_rank_main_address_and_port_from_slurm(tmp_path):
     assert resolved["RESUME"] == "false"
     cmd = shlex.split(resolved["COMMAND"])
     recipe = str(REPO / "recipes" / "accelerate" / "deepspeed_zero2_multinode.yaml")
-    assert cmd[:4] == ["accelerate", "launch", "--config_file", recipe]
-    assert cmd[4:10] == [
+    assert cmd[:3] == ["lerobot-layerroute-launch", "--config_file", recipe]
+    assert cmd[3:9] == [
         "--machine_rank",
         "1",
         "--main_process_ip",
@@ -69,7 +69,7 @@ def test_dry_run_resolves_rank_main_address_and_port_from_slurm(tmp_path):
         "--main_process_port",
         "24242",
     ]
-    assert cmd[10:12] == ["-m", "lerobot_layerroute.train"] and f"--trainer.recipe={recipe}" in cmd
+    assert cmd[9:11] == ["-m", "lerobot_layerroute.train"] and f"--trainer.recipe={recipe}" in cmd
     assert cmd[-1] == "--steps=10" and "--resume=true" not in cmd
 
     # rank 0 of a bracketed list, an explicit address and port, and the automatic resume

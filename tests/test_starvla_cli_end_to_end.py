@@ -21,6 +21,7 @@ def _run(cmd: list[str], timeout: int) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_lerobot_train_then_eval_starvla_on_pusht(tmp_path: Path, tiny_qwen_vl_dir: Path):
     from lerobot_layerroute.fixtures.datasets import record_pusht_dataset

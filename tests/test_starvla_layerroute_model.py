@@ -66,9 +66,9 @@ class _spy_read:  # noqa: N801  (used like a hook handle)
     def __init__(self, reread, block, store):
         self.reread, original = reread, reread.read
 
-        def read(memory, current):
+        def read(memory, current, query=None):
             store[block] = [memory.stacked[:, :, i] for i in range(len(memory))] + [current]
-            return original(memory, current)
+            return original(memory, current, query)
 
         reread.read = read
 
@@ -266,6 +266,7 @@ def test_inference_cache_gives_the_direct_computation(tiny_qwen_vl_dir, route):
     assert_same_routing(cached_rec.passes, direct_rec.passes, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_compiled_denoise_step_gives_the_eager_actions(tiny_qwen_vl_dir):
     from lerobot_layerroute.policies import common
 
@@ -281,3 +282,18 @@ def test_compiled_denoise_step_gives_the_eager_actions(tiny_qwen_vl_dir):
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
     assert len(eager_rec.passes) == policy.config.num_inference_steps
     assert_same_routing(compiled_rec.passes, eager_rec.passes, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_sampling_gives_the_eager_actions(tiny_qwen_vl_dir):
+    """compile_sampling (issue 23): the VLM pass and the whole Euler loop compiled, same actions."""
+    from lerobot_layerroute.policies import common
+
+    policy = tiny_policy(tiny_qwen_vl_dir)
+    randomize_routing(policy)
+    noise = torch.randn(2, CHUNK, ACTION_DIM)
+    eager = policy.predict_action_chunk(make_batch(), noise=noise)
+    policy.config.compile_sampling = True
+    compiled = policy.predict_action_chunk(make_batch(), noise=noise)
+    assert (type(policy.model), "integrate", policy.config.compile_mode) in common._COMPILED
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)

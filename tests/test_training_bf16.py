@@ -78,6 +78,7 @@ def bf16_runs(tmp_path_factory, tokenizers, synthetic_dataset):
     return runs
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("engine", ENGINES)
 @pytest.mark.parametrize("policy", POLICIES)
 def test_bf16_trains_on_two_cpu_ranks(bf16_runs, policy, engine):
@@ -101,6 +102,7 @@ def test_bf16_trains_on_two_cpu_ranks(bf16_runs, policy, engine):
     assert state["skipped_steps"] == 0  # no step was skipped for a non-finite loss or gradient
 
 
+@pytest.mark.slow
 def test_zero2_bf16_stop_and_resume_continues_the_same_run(
     bf16_runs, tmp_path, tokenizers, synthetic_dataset
 ):

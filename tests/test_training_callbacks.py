@@ -80,6 +80,10 @@ class FakeTrainer:
     def log(self, metrics, images=None, step=None):
         self.logged.append((self.step if step is None else step, dict(metrics), images))
 
+    # The trainer alone dispatches hooks: callbacks ask it for a checkpoint or a validation report.
+    save_checkpoint = Trainer.save_checkpoint
+    report_validation = Trainer.report_validation
+
 
 class Clock:
     def __init__(self) -> None:

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from lerobot_layerroute.training.cli import main
+from lerobot_layerroute.training.exit_status import ExitStatus
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes" / "accelerate"
@@ -104,18 +105,21 @@ def test_dataset_not_local_while_offline(
 
 def test_resume_dir_missing_or_incomplete(tmp_path, capsys):
     rc, _, err, took = run_cli(["--resume=true", f"--output_dir={tmp_path / 'never_ran'}"], capsys)
-    assert rc == 2 and took < FAST_S
+    assert rc == ExitStatus.RESUME_REFUSED and took < FAST_S
     assert "Cannot resume: " in _error_line(err) and "does not exist" in _error_line(err)
 
     partial = tmp_path / "killed"
     (partial / "checkpoints" / ".tmp-000002" / "pretrained_model").mkdir(parents=True)
     rc, _, err, _ = run_cli(["--resume=true", f"--output_dir={partial}"], capsys)
-    assert rc == 2 and "has no complete checkpoint" in _error_line(err)
+    assert rc == ExitStatus.RESUME_REFUSED and "has no complete checkpoint" in _error_line(err)
 
     (partial / "checkpoints" / "000002").mkdir()
     (partial / "checkpoints" / "last").symlink_to("000002")
     rc, _, err, _ = run_cli(["--resume=true", f"--output_dir={partial}"], capsys)
-    assert rc == 2 and "the checkpoint is incomplete: checkpoint.json is missing" in _error_line(err)
+    assert (
+        rc == ExitStatus.RESUME_REFUSED
+        and "the checkpoint is incomplete: checkpoint.json is missing" in _error_line(err)
+    )
 
     rc, _, err, _ = run_cli(["--resume=true"], capsys)
     assert rc == 2 and "--resume=true needs the run to continue" in _error_line(err)

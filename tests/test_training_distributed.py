@@ -147,6 +147,7 @@ def ddp_runs(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset):
     return tmp, first, again
 
 
+@pytest.mark.slow
 def test_ddp_two_gloo_ranks_really_run(ddp_runs):
     _, ranks, _ = ddp_runs
     assert [r["rank"] for r in ranks] == [0, 1]

@@ -58,6 +58,7 @@ def _dry_run(capsys, args: list[str]) -> tuple[dict, str]:
     return json.loads(captured.out), captured.err
 
 
+@pytest.mark.slow
 def test_a_plan_that_does_not_fit_warns_naming_settings_that_fit(tmp_path, capsys):
     args = _dry_run_args(SCRIPT, tmp_path, *TINY, "--trainer.device_memory_gib=2")
     report, err = _dry_run(capsys, args)
@@ -90,17 +91,32 @@ def test_device_memory_must_be_positive(tmp_path, capsys):
     assert "trainer.device_memory_gib must be a positive number" in capsys.readouterr().err
 
 
+#: The two DDP settings the paper's pi0.5 recipe now sets (issue 23), back at PyTorch's defaults.
+WITHOUT_SAVINGS = ("--trainer.ddp_gradient_as_bucket_view=false", "--trainer.adamw_implementation=foreach")
+
+
 @pytest.mark.slow
 def test_paper_runs_at_80_and_141_gib(tmp_path, capsys):
-    """pi05_layerroute's paper run (DDP, micro-batch 32, checkpointing on) needs more than an
-    80 GiB GPU; ZeRO-2 fits it; on 141 GiB it fits as it is."""
-    report, err = _dry_run(capsys, _dry_run_args(SCRIPT, tmp_path, "--trainer.device_memory_gib=80"))
+    """pi05_layerroute's paper run (DDP, micro-batch 32, checkpointing on) at PyTorch's DDP and
+    AdamW defaults needs more than an 80 GiB GPU; ZeRO-2 fits it; on 141 GiB it fits as it is.
+    With the recipe's own settings (gradients as bucket views, fused AdamW) it fits 80 GiB."""
+    args = _dry_run_args(SCRIPT, tmp_path, *WITHOUT_SAVINGS, "--trainer.device_memory_gib=80")
+    report, err = _dry_run(capsys, args)
     planned = report["memory"]["planned"]
     assert planned["gradient_checkpointing"] is True and planned["micro_batch"] == 32
+    assert planned["gradient_as_bucket_view"] is False and planned["adamw_implementation"] == "foreach"
     warning = next(line for line in err.splitlines() if line.startswith(WARNING))
     assert "Settings that fit: DeepSpeed ZeRO-2" in warning
-    report, err = _dry_run(capsys, _dry_run_args(SCRIPT, tmp_path, "--trainer.device_memory_gib=141"))
+    args = _dry_run_args(SCRIPT, tmp_path, *WITHOUT_SAVINGS, "--trainer.device_memory_gib=141")
+    report, err = _dry_run(capsys, args)
     assert report["memory"]["fits"] is True and WARNING not in err
+    # the recipe as it is: the same global batch, planned under 80 GB
+    report, err = _dry_run(capsys, _dry_run_args(SCRIPT, tmp_path, "--trainer.device_memory_gib=74.5"))
+    planned = report["memory"]["planned"]
+    assert planned["gradient_as_bucket_view"] is True and planned["adamw_implementation"] == "fused"
+    assert planned["micro_batch"] == 32 and planned["world_size"] == 8
+    assert report["memory"]["fits"] is True and WARNING not in err
+    assert planned["required_device_bytes"] < 80 * 10**9
 
 
 @pytest.mark.slow

@@ -43,9 +43,9 @@ from lerobot_layerroute.policies.normalization import NormSourceError
 from lerobot_layerroute.training import Callback, Trainer
 from lerobot_layerroute.training.cli import main as cli_main
 from lerobot_layerroute.training.cli import parse_config, prepare_resume_args
-from lerobot_layerroute.training.data import build_loader, build_sampler
+from lerobot_layerroute.training.data import build_loader, build_mixture_dataset, build_sampler
 from lerobot_layerroute.training.errors import TrainerSetupError
-from lerobot_layerroute.training.mixture import build_mixture_dataset
+from lerobot_layerroute.training.exit_status import ExitStatus
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -209,6 +209,7 @@ def _policy_batch(cfg, dataset, indices: list[int]):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("policy", ["pi05_layerroute", "starvla_layerroute"])
 def test_padded_action_dimensions_get_zero_loss_gradient(
     policy, mixture_datasets, tiny_tokenizer_dir, tiny_qwen_vl_dir, tmp_path
@@ -255,6 +256,7 @@ def test_padded_action_dimensions_get_zero_loss_gradient(
 
 
 # ---------------------------------------------------------------------- checkpoints
+@pytest.mark.slow
 def test_checkpoint_round_trips_every_sources_statistics(runs, mixture_datasets):
     from lerobot.processor import PolicyProcessorPipeline
 
@@ -352,6 +354,7 @@ def run_lerobot_eval(checkpoint: Path, out: Path, norm_source: str | None, monke
     return captured
 
 
+@pytest.mark.slow
 def test_lerobot_eval_unnormalises_with_the_chosen_norm_source(runs, mixture_datasets, tmp_path, monkeypatch):
     results = {
         name: run_lerobot_eval(runs.checkpoint, tmp_path / name, name, monkeypatch) for name in ("a", "c")
@@ -386,6 +389,7 @@ def test_a_mixture_checkpoint_without_norm_source_is_refused(runs, tmp_path, mon
     assert serve.main(["--checkpoint", str(runs.checkpoint), "--port", "0", "--norm-source", "zzz"]) == 2
 
 
+@pytest.mark.slow
 def test_server_unnormalises_with_the_chosen_norm_source(runs, mixture_datasets):
     from lerobot_layerroute.serving.policy import ServedPolicy
 
@@ -437,6 +441,75 @@ def test_resume_refuses_another_mixture(runs, mixture_datasets, tmp_path):
         fit(args)
 
 
+def test_resume_with_another_mixture_is_refused_before_anything_is_built(
+    runs, mixture_datasets, tmp_path, monkeypatch
+):
+    """Issue 22: the pre-flight compares the checkpoint's mixture with the configured one (from
+    metadata alone) before the dataset or the policy is built."""
+    import lerobot.policies
+
+    from lerobot_layerroute.training import trainer as trainer_module
+
+    def not_built(*args, **kwargs):
+        raise AssertionError("built before the resume check")
+
+    monkeypatch.setattr(trainer_module, "make_datasets", not_built)
+    monkeypatch.setattr(lerobot.policies, "make_policy", not_built)
+    changed = write_mixture(tmp_path / "changed.yaml", {"a": 1.0, "b": 1.0, "c": 3.0})
+    args = ["--resume=true", f"--output_dir={runs.split_dir}", f"--dataset.mixture={changed}", "--steps=6"]
+    with pytest.raises(TrainerSetupError, match="Cannot resume this mixture exactly") as refused:
+        fit(args)
+    message = str(refused.value)
+    assert "'probabilities': [0.333333333333, 0.333333333333, 0.333333333333]" in message, message
+    assert "'probabilities': [0.2, 0.2, 0.6]" in message and "mixture file of the run" in message, message
+
+
+def test_two_mixture_checkpoints_in_one_process_each_unnormalise_with_their_own(runs, mixture_datasets):
+    """Issue 22 (must show): two checkpoints of the same mixture, loaded as ``lerobot-eval`` loads
+    them (policy first, then processors from its ``pretrained_path``) with different statistics
+    sources; each (un)normalises with its own source's statistics, computed here from the parquet
+    files, and a per-request switch of one (``using_norm_source``) leaves the other alone."""
+    from lerobot.configs import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    checkpoints = {"a": runs.checkpoint, "c": runs.split_dir / "checkpoints" / "last" / "pretrained_model"}
+    policies = {}
+    for name, checkpoint in checkpoints.items():
+        config = PreTrainedConfig.from_pretrained(checkpoint)
+        config.pretrained_path, config.device, config.norm_source = checkpoint, "cpu", name
+        policies[name] = get_policy_class(config.type).from_pretrained(checkpoint, config=config)
+    processors = {
+        name: make_pre_post_processors(policy_cfg=p.config, pretrained_path=p.config.pretrained_path)
+        for name, p in policies.items()
+    }  # both loaded before either is used
+    fixed = torch.linspace(-0.9, 0.9, MAX_ACTION_DIM)[None]
+
+    def expected_actions(name: str) -> np.ndarray:
+        st = source_stats(mixture_datasets, name)["action"]
+        return quantile_unnormalise(fixed[:, : ACTION_DIMS[name]].numpy().astype(np.float64), st)
+
+    for name, (pre, post) in processors.items():
+        assert normalization.choose_norm_source(NAMES, policies[name].config.norm_source) == name
+        np.testing.assert_allclose(post(fixed.clone()).numpy(), expected_actions(name), rtol=1e-5, atol=1e-5)
+        observation = _observation(name)
+        state = pre(observation)["observation.state"]
+        st = source_stats(mixture_datasets, name)["observation.state"]
+        expected_state = np.zeros((1, MAX_STATE_DIM))
+        expected_state[:, : STATE_DIMS[name]] = quantile_normalise(
+            observation["observation.state"].numpy().astype(np.float64), st
+        )
+        np.testing.assert_allclose(state.numpy(), expected_state, rtol=1e-5, atol=1e-5)
+    (_, post_a), (_, post_c) = processors["a"], processors["c"]
+    assert not np.allclose(post_a(fixed.clone()).numpy(), post_c(fixed.clone()).numpy())
+    # A per-request choice switches only the named pipeline, and only within the block.
+    with normalization.using_norm_source("c", post_a):
+        np.testing.assert_allclose(post_a(fixed.clone()).numpy(), expected_actions("c"), rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(post_c(fixed.clone()).numpy(), expected_actions("c"), rtol=1e-5, atol=1e-5)
+    with normalization.using_norm_source("a", post_c):
+        np.testing.assert_allclose(post_a(fixed.clone()).numpy(), expected_actions("a"), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(post_c(fixed.clone()).numpy(), expected_actions("c"), rtol=1e-5, atol=1e-5)
+
+
 # -------------------------------------------------------------------- set-up errors
 def test_an_unmappable_source_fails_before_the_model_is_built(
     mixture_datasets, tiny_tokenizer_dir, tmp_path, monkeypatch, capsys
@@ -449,14 +522,17 @@ def test_an_unmappable_source_fails_before_the_model_is_built(
     monkeypatch.setattr(lerobot.policies, "make_policy", no_model)
     data = mixture_datasets
     too_small = train_args(data, tiny_tokenizer_dir, tmp_path / "a", extra=["--policy.max_action_dim=5"])
-    assert cli_main(too_small) == 2
+    assert cli_main(too_small) == ExitStatus.DATASET_INVALID
     err = capsys.readouterr().err
     assert "source 'b'" in err and "'action'" in err and "(7,)" in err and "(5,)" in err, err
     renamed = write_mixture(
         tmp_path / "bad_rename.yaml",
         extra="    rename_map: {observation.images.top: observation.images.front}\n",
     )
-    assert cli_main(train_args(data, tiny_tokenizer_dir, tmp_path / "b", mixture=renamed)) == 2
+    assert (
+        cli_main(train_args(data, tiny_tokenizer_dir, tmp_path / "b", mixture=renamed))
+        == ExitStatus.DATASET_INVALID
+    )
     err = capsys.readouterr().err
     assert "source 'c'" in err and "observation.images.top" in err and "observation.images.front" in err, err
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -100,7 +100,7 @@ def ddp_mixture_run(tmp_path_factory, mixture_datasets, tiny_tokenizer_dir):
 def expected_draws(mixture_datasets, tiny_tokenizer_dir, tmp: Path) -> list[list[list[list[int]]]]:
     """Each rank's draws recomputed in this process from the seed: a pure function of it."""
     from lerobot_layerroute.training.cli import parse_config
-    from lerobot_layerroute.training.mixture import MixtureSampler, build_mixture_dataset
+    from lerobot_layerroute.training.data import MixtureSampler, build_mixture_dataset
 
     cfg = parse_config(_args(mixture_datasets, tiny_tokenizer_dir, tmp / "recomputed"))
     dataset = build_mixture_dataset(cfg)
@@ -115,6 +115,7 @@ def expected_draws(mixture_datasets, tiny_tokenizer_dir, tmp: Path) -> list[list
     return out
 
 
+@pytest.mark.slow
 def test_two_ranks_draw_different_frames_reproducibly(ddp_mixture_run, mixture_datasets, tiny_tokenizer_dir):
     tmp, first = ddp_mixture_run
     r0, r1 = first

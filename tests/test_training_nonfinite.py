@@ -23,6 +23,7 @@ from __future__ import annotations
 import glob
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -33,11 +34,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from training_utils import tiny_train_args
+from training_utils import tiny_train_args, two_rank_env
 
 from lerobot_layerroute.training import NonFiniteTrainingError, TrainerConfig, TrainerSetupError
 from lerobot_layerroute.training.checkpoint import check_finite_weights
 from lerobot_layerroute.training.cli import main
+from lerobot_layerroute.training.exit_status import ExitStatus
 from lerobot_layerroute.training.nonfinite import StepHealth, format_sample
 
 REPO = Path(__file__).resolve().parents[1]
@@ -241,7 +243,7 @@ def test_a_checkpoint_of_non_finite_weights_is_refused():
 
 
 # ----------------------------------------------- single process: the stop
-def test_a_run_of_all_nan_frames_stops_with_exit_status_2_and_last_intact(
+def test_a_run_of_all_nan_frames_stops_with_exit_status_non_finite_and_last_intact(
     tmp_path, tiny_tokenizer_dir, synthetic_dataset, capsys
 ):
     """Two good steps (checkpoint 2), then resumed onto a dataset whose every action is NaN:
@@ -262,7 +264,7 @@ def test_a_run_of_all_nan_frames_stops_with_exit_status_2_and_last_intact(
         ]
     )
     err = capsys.readouterr().err
-    assert status == 2
+    assert status == ExitStatus.NON_FINITE
     assert "error: 2 optimisation steps in a row were skipped (steps 3-4" in err
     assert "non-finite batch values" in err and "checkpoints/000002" in err
 
@@ -318,6 +320,7 @@ def ddp_runs(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset) -> DDPRuns
     return DDPRuns(tmp, bad, forced, step, rank, micro)
 
 
+@pytest.mark.slow
 def test_ddp_bad_frame_skips_that_step_on_both_ranks(ddp_runs):
     k = ddp_runs.step
     for r in ddp_runs.bad:
@@ -371,6 +374,7 @@ def test_ddp_weights_equal_a_clean_run_that_skips_the_same_step(ddp_runs):
 
 
 # ------------------------------------------------ DeepSpeed ZeRO-2 (CPU)
+@pytest.mark.slow
 def test_deepspeed_zero2_bad_frame_skips_inside_the_engine_on_both_ranks(
     tmp_path, tiny_tokenizer_dir, synthetic_dataset
 ):
@@ -396,3 +400,36 @@ def test_deepspeed_zero2_bad_frame_skips_inside_the_engine_on_both_ranks(
     assert skip[0]["bad_samples"] == [
         {"index": BAD_FRAME, "keys": ["action"], "micro_batch": micro, "rank": rank}
     ]
+
+
+# ------------------------------------- the stop under the launcher (2 ranks)
+def test_repeated_skips_under_the_launcher_exit_non_finite_on_every_rank_without_an_abort(
+    tmp_path, tiny_tokenizer_dir, synthetic_dataset
+):
+    """Issue 22's must-show: the repeated-skip stop of 2 gloo ranks under ``accelerate launch``
+    (:mod:`lerobot_layerroute.training.launch`) returns the documented status from the launcher,
+    every rank exits with it, and no rank aborts in its teardown."""
+    recipe = RECIPES / "cpu_ddp_2proc.yaml"
+    all_nan = nan_copy(synthetic_dataset.root, tmp_path / "all_nan", range(20))
+    extra = [f"--trainer.recipe={recipe}", "--trainer.max_consecutive_skips=2"]
+    args = tiny_train_args(tiny_tokenizer_dir, all_nan, tmp_path / "out", steps=4, save_freq=4, extra=extra)
+    cmd = [
+        sys.executable,
+        *("-m", "lerobot_layerroute.training.launch", "--config_file", str(recipe)),
+        *("-m", "lerobot_layerroute.train", *args),
+    ]
+    proc = subprocess.run(
+        cmd, cwd=REPO, env=two_rank_env(), capture_output=True, text=True, timeout=LAUNCH_TIMEOUT_S
+    )
+    output = proc.stdout + proc.stderr
+    (tmp_path / "launch.log").write_text(output)
+    assert proc.returncode == ExitStatus.NON_FINITE, output[-6000:]
+    assert "non-finite batch values (on 2 of 2 ranks)" in output  # a world of 2 ranks, both bad
+    assert output.count("error: 2 optimisation steps in a row were skipped (steps 1-2") == 2  # each rank
+    # Each rank stops with status 5; a rank still shutting down when the launcher's agent sees the
+    # other one exit is ended by the agent's SIGTERM (143); neither aborts (134 / -6).
+    statuses = [int(s) for s in re.findall(r"launch: rank (?:0|1) exited with status (\d+)", output)]
+    assert len(statuses) == 2 and 5 in statuses and set(statuses) <= {5, 143}, statuses
+    for abort in ("SIGABRT", "Signal 6", "exitcode  : -6", "status 134", "Aborted"):
+        assert abort not in output, output[-6000:]
+    assert not (tmp_path / "out" / "checkpoints" / "last").exists()  # no step was good: no checkpoint

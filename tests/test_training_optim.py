@@ -118,3 +118,39 @@ def test_param_groups_must_cover_every_parameter_once():
     twice = Policy(lambda m: [{"params": list(m.parameters())}, {"params": list(m.b.parameters())}])
     with pytest.raises(TrainerSetupError, match="in both groups"):
         policy_param_groups(twice)
+
+
+@pytest.mark.parametrize("implementation", ["foreach", "fused", "for_loop"])
+def test_adamw_implementations_give_the_same_update(implementation):
+    """``--trainer.adamw_implementation`` changes how AdamW runs, not what it computes (issue 23)."""
+    from lerobot.optim import AdamWConfig
+
+    from lerobot_layerroute.training.optim import ADAMW_IMPLEMENTATIONS, build_optimizer
+
+    def step(impl):
+        torch.manual_seed(0)
+        model = torch.nn.Sequential(torch.nn.Linear(8, 16), torch.nn.Linear(16, 4))
+        cfg = AdamWConfig(lr=1e-2, betas=(0.9, 0.95), eps=1e-8, weight_decay=1e-2)
+        opt = build_optimizer(model, cfg, impl)
+        for _ in range(3):
+            model(torch.randn(5, 8)).square().mean().backward()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+        return opt, torch.cat([p.detach().flatten() for p in model.parameters()])
+
+    opt, params = step(implementation)
+    _, reference = step(None)
+    for group in opt.param_groups:
+        assert {k: group[k] for k in ADAMW_IMPLEMENTATIONS[implementation]} == ADAMW_IMPLEMENTATIONS[
+            implementation
+        ]
+        assert group["lr"] == 1e-2 and group["betas"] == (0.9, 0.95) and group["weight_decay"] == 1e-2
+    torch.testing.assert_close(params, reference, rtol=1e-6, atol=1e-7)
+
+
+def test_unknown_adamw_implementation_is_refused():
+    from lerobot_layerroute.training.errors import TrainerSetupError
+    from lerobot_layerroute.training.optim import adamw_kwargs
+
+    with pytest.raises(TrainerSetupError, match="adamw_implementation='apex' is not one of foreach, fused"):
+        adamw_kwargs("apex")

@@ -19,10 +19,15 @@ from mixture_utils import NAMES, quantile_normalise, source_stats, train_args
 
 from lerobot_layerroute.training.cli import main as cli_main
 from lerobot_layerroute.training.cli import parse_config
-from lerobot_layerroute.training.data import build_sampler, check_dataset_available
+from lerobot_layerroute.training.data import (
+    build_mixture_dataset,
+    build_mixture_metadata,
+    build_sampler,
+    check_dataset_available,
+)
+from lerobot_layerroute.training.data.stats import merge_feature_stats
 from lerobot_layerroute.training.errors import DatasetCheckError, DatasetFormatError, TrainerSetupError
-from lerobot_layerroute.training.mixture import build_mixture_dataset, build_mixture_metadata
-from lerobot_layerroute.training.mixture_stats import merge_feature_stats
+from lerobot_layerroute.training.exit_status import ExitStatus
 
 pytestmark = pytest.mark.timeout(600)
 
@@ -56,13 +61,13 @@ def _no_model(monkeypatch) -> None:
 def _refused_by_dry_run_and_training(args: list[str], out: Path, capsys, *expected: str) -> None:
     """``--dry-run`` exits 2 with the error in ``checks.dataset``; training exits 2 before the model
     is built (``make_policy`` patched to fail) and writes nothing; both messages name ``expected``."""
-    assert cli_main([*args, "--dry-run"]) == 2
+    assert cli_main([*args, "--dry-run"]) == ExitStatus.DATASET_INVALID
     captured = capsys.readouterr()
     report = json.loads(captured.out)
     assert report["checks"]["dataset"].startswith("invalid:"), report["checks"]
     for text in expected:
         assert text in report["checks"]["dataset"] and text in captured.err, (text, captured.err)
-    assert cli_main(args) == 2
+    assert cli_main(args) == ExitStatus.DATASET_INVALID
     err = capsys.readouterr().err
     for text in expected:
         assert text in err, (text, err)

@@ -70,8 +70,8 @@ def test_script_dry_run_resolves(benchmark, policy, seed, tmp_path, capsys):
 
     launch = printed_command(script, tmp_path)
     recipe = next(a.split("=", 1)[1] for a in launch if a.startswith("--trainer.recipe="))
-    assert launch[:4] == ["accelerate", "launch", "--config_file", recipe]
-    assert launch[4:6] == ["-m", "lerobot_layerroute.train"]
+    assert launch[:3] == ["lerobot-layerroute-launch", "--config_file", recipe]
+    assert launch[3:5] == ["-m", "lerobot_layerroute.train"]
 
     dry = printed_command(script, tmp_path, "--dry-run")
     assert dry[1:3] == ["-m", "lerobot_layerroute.train"]
@@ -118,6 +118,9 @@ def test_script_dry_run_resolves(benchmark, policy, seed, tmp_path, capsys):
     else:
         assert report["scheduler"]["type"] == "layerroute_warmup_constant"
         assert report["scheduler"]["num_warmup_steps"] == 5_000 and opt["lr"] == 5e-5
+        # the 80 GB fit (issue 23): DDP's buckets hold the gradients, AdamW runs fused
+        trainer = cfg["trainer"]
+        assert trainer["ddp_gradient_as_bucket_view"] is True and trainer["adamw_implementation"] == "fused"
 
 
 def test_overrides_reach_the_command(tmp_path):
@@ -131,12 +134,13 @@ def test_overrides_reach_the_command(tmp_path):
         RECIPE="accelerate/deepspeed_zero2_multinode.yaml",
         ACCELERATE_ARGS="--machine_rank 1 --main_process_ip 10.1.2.3",
     )
-    assert cmd[3].endswith("recipes/accelerate/deepspeed_zero2_multinode.yaml")
-    assert cmd[4:8] == ["--machine_rank", "1", "--main_process_ip", "10.1.2.3"]
+    assert cmd[2].endswith("recipes/accelerate/deepspeed_zero2_multinode.yaml")
+    assert cmd[3:7] == ["--machine_rank", "1", "--main_process_ip", "10.1.2.3"]
     assert "--dataset.repo_id=local/mine" in cmd and "--dataset.root=/data/mine" in cmd
     assert cmd[-1] == "--steps=10"  # extra flags come last, so they win
 
 
+@pytest.mark.slow
 def test_a_script_dry_run_end_to_end(tmp_path):
     proc = subprocess.run(
         ["bash", str(RUNS / "libero" / "pi05_layerroute_seed7.sh"), "--dry-run"],
@@ -244,6 +248,7 @@ def _load(checkpoint: Path, norm_source: str | None):
     return policy, pre, post
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("policy", ["pi05", "starvla"])
 def test_robocasa_gr1_script_trains_the_paper_spaces(
     policy, gr1_mixture, tmp_path, tiny_tokenizer_dir, tiny_qwen_vl_dir
@@ -294,6 +299,7 @@ def test_robocasa_gr1_script_trains_the_paper_spaces(
     np.testing.assert_allclose(back[:, -3:], raw.numpy()[:, 41:44], atol=1e-4, rtol=0)
 
 
+@pytest.mark.slow
 def test_simplerenv_script_trains_without_state(mixture_datasets, tmp_path, tiny_tokenizer_dir):
     """The SimplerEnv paper run with only size flags: no state in the checkpoint, and it acts
     on an observation without one (StarVLA's SimplerEnv client sends image and text only)."""

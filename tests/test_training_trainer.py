@@ -8,6 +8,7 @@ resumed. Losses are compared bit for bit.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,8 +16,8 @@ import pytest
 import torch
 from training_utils import LossRecorder, tiny_train_args
 
-from lerobot_layerroute.training import Trainer
-from lerobot_layerroute.training.checkpoint import MANIFEST, checkpoint_problems
+from lerobot_layerroute.training import Callback, Trainer
+from lerobot_layerroute.training.checkpoint import MANIFEST, checkpoint_problems, read_callback_states
 from lerobot_layerroute.training.cli import parse_config, prepare_resume_args
 
 STEPS = 6
@@ -71,6 +72,7 @@ def runs(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset) -> Runs:
     return Runs(a, a_losses, b_losses, c_losses, tmp / "c", stopped_losses, resumed, resumed_losses)
 
 
+@pytest.mark.slow
 def test_same_seed_gives_bit_identical_losses_and_another_seed_differs(runs):
     assert sorted(runs.a_losses) == list(range(1, STEPS + 1))
     assert runs.a_losses == runs.b_losses  # exact float equality, every step
@@ -166,6 +168,7 @@ def test_pretrained_model_loads_the_way_lerobot_eval_loads_it(runs, synthetic_da
     assert action.shape == (1, synthetic_dataset.action_dim) and torch.isfinite(action).all()
 
 
+@pytest.mark.slow
 def test_periodic_heldout_evaluation_is_logged(tmp_path, tiny_tokenizer_dir):
     from types import SimpleNamespace
 
@@ -204,3 +207,90 @@ def test_checkpoint_evaluates_with_lerobot_eval_on_pusht(tmp_path, tiny_tokenize
     assert rc == 0, output[-4000:]
     overall = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["overall"]
     assert overall["n_episodes"] == 1
+
+
+class StepCounter(Callback):
+    """A callback with state of its own: the steps it has seen, over every launch of a run."""
+
+    def __init__(self) -> None:
+        self.seen: list[int] = []
+        self.loaded: dict | None = None
+
+    def state_dict(self):
+        return {"seen": list(self.seen)}
+
+    def load_state_dict(self, state):
+        self.loaded = dict(state)
+        self.seen = list(state["seen"])
+
+    def on_train_batch_end(self, trainer, metrics):
+        self.seen.append(trainer.step)
+
+
+def test_a_stopped_run_saves_without_default_callbacks_and_callback_state_is_resumed(
+    tmp_path, tiny_tokenizer_dir, synthetic_dataset
+):
+    """The trainer owns the checkpoint on stop (``--trainer.steps_per_run``), whatever the
+    callbacks; a callback's ``state_dict`` is saved with it and handed back on resume."""
+    out = tmp_path / "run"
+    args = tiny_train_args(
+        tiny_tokenizer_dir,
+        synthetic_dataset,
+        out,
+        steps=3,
+        save_freq=100,
+        extra=["--trainer.steps_per_run=2"],
+    )
+    counter = StepCounter()
+    trainer = Trainer(parse_config(args), callbacks=[counter], use_default_callbacks=False)
+    result = trainer.fit()
+    assert result.step == 2 and result.stopped_early
+    last = out / "checkpoints" / "last"
+    assert result.last_checkpoint == last.resolve() and checkpoint_problems(last) == []
+    assert json.loads((last / "trainer_state.json").read_text())["step"] == 2
+    assert read_callback_states(last) == {"StepCounter": {"seen": [1, 2]}}
+
+    resumed_counter = StepCounter()
+    resumed = Trainer(
+        parse_config(prepare_resume_args(["--resume=true", f"--output_dir={out}"])),
+        callbacks=[resumed_counter],
+        use_default_callbacks=False,
+    )
+    resumed.fit()
+    assert resumed.start_step == 2 and resumed.step == 3
+    assert resumed_counter.loaded == {"seen": [1, 2]} and resumed_counter.seen == [1, 2, 3]
+    # A run that reached --steps is saved by the Checkpointing callback only (none here).
+    assert os.readlink(out / "checkpoints" / "last") == "000002"
+
+
+class InitialWeights(Callback):
+    def on_fit_start(self, trainer):
+        self.state = {k: v.detach().clone() for k, v in trainer.unwrapped_policy.state_dict().items()}
+
+
+#: The flag of ``torch.optim.AdamW`` each ``--trainer.adamw_implementation`` sets.
+ADAMW_FLAGS = {"foreach": ("foreach", True), "for_loop": ("foreach", False), "fused": ("fused", True)}
+
+
+@pytest.mark.slow
+def test_adamw_implementations_train_to_the_same_parameters(tmp_path, tiny_tokenizer_dir, synthetic_dataset):
+    """``--trainer.adamw_implementation`` changes how AdamW runs, not the weights (issue 23)."""
+    initial = InitialWeights()
+
+    def trained(implementation: str) -> dict[str, torch.Tensor]:
+        extra = ["--save_checkpoint=false", f"--trainer.adamw_implementation={implementation}"]
+        args = tiny_train_args(
+            tiny_tokenizer_dir, synthetic_dataset, tmp_path / implementation, steps=2, extra=extra
+        )
+        trainer = Trainer(parse_config(args), callbacks=[initial], use_default_callbacks=False)
+        trainer.fit()
+        optimizer = getattr(trainer.optimizer, "optimizer", trainer.optimizer)
+        flag, value = ADAMW_FLAGS[implementation]
+        assert type(optimizer) is torch.optim.AdamW and optimizer.defaults[flag] is value
+        return {k: v.detach().clone() for k, v in trainer.unwrapped_policy.state_dict().items()}
+
+    default = trained("foreach")
+    assert any(not torch.equal(default[k], initial.state[k]) for k in default)  # the steps moved the weights
+    for_loop, fused = trained("for_loop"), trained("fused")
+    assert all(torch.equal(default[k], for_loop[k]) for k in default)
+    assert all(torch.allclose(default[k], fused[k], atol=1e-6, rtol=0) for k in default)

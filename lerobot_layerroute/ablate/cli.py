@@ -86,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         flush=True,
     )
     try:
-        from .presets import prepare
+        from .prepare import prepare
 
         prepare(cfg, subprocess_env(cfg), runner.log)
         if cfg.dry_run:

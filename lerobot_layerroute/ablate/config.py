@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .presets import PRESETS, Preset, get_preset, preset_study_defaults, tiny_tokenizer
 from .variants import VARIANTS, Table, resolve_table
 
 #: Flags of each pass-through group that the study sets itself -> the study flag to use.
@@ -69,7 +70,6 @@ PASS_THROUGH = {"train": TRAIN_OWNED, "eval": EVAL_OWNED, "analyze": ANALYZE_OWN
 #: Fields given as lists (``a,b`` is accepted as well as ``[a,b]``).
 LIST_FLAGS = ("seeds", "variants", "env.tasks", "stages")
 STAGES = ("train", "eval", "analysis")
-PRESETS = ("fetch_tiny",)
 
 #: The LIBERO suites of the paper (Avg4), in the paper's column order, and their column names.
 LIBERO_SUITES: dict[str, str] = {
@@ -115,7 +115,7 @@ class AblateConfig:
     output_dir: Path | None = None
     dataset: DatasetArgs = field(default_factory=DatasetArgs)
     env: EnvArgs = field(default_factory=EnvArgs)
-    #: ``fetch_tiny``: the CPU study (``make study``): a tiny policy, a local tokenizer and a
+    #: ``fetch_tiny`` (:mod:`.presets`): the CPU study (``make study``): a tiny policy, a local tokenizer and a
     #: three-task Fetch dataset recorded under ``<output_dir>/data`` when missing.
     preset: str | None = None
     #: Training budget, the same for every run.
@@ -153,7 +153,7 @@ class AblateConfig:
     jobs: int = 1
     #: ``OMP_NUM_THREADS`` / ``MKL_NUM_THREADS`` of every subprocess; None: inherited.
     num_threads: int | None = None
-    #: ``fetch_tiny``: expert episodes recorded per task.
+    #: A preset's recording: expert episodes recorded per task.
     record_episodes: int = 60
     dry_run: bool = False
     #: Echo every subprocess line (otherwise: the study's progress lines; full logs under logs/).
@@ -371,8 +371,6 @@ def parse_config(argv: Sequence[str]) -> AblateConfig:
             preset = arg.split("=", 1)[1] or None
     defaults: list[str] = []
     if preset is not None:
-        from .presets import preset_study_defaults
-
         if preset not in PRESETS:
             raise AblateConfigError(f"--preset={preset!r}; expected one of {', '.join(PRESETS)}.")
         defaults = normalize_lists(preset_study_defaults(preset))
@@ -389,8 +387,41 @@ def parse_config(argv: Sequence[str]) -> AblateConfig:
     if cfg.env.type == "libero" and cfg.dataset.repo_id is None:
         cfg.dataset.repo_id = LIBERO_DATASET
     if cfg.preset is not None:
-        from .presets import apply_preset
-
         apply_preset(cfg)
     cfg.validate()
     return cfg
+
+
+def data_dir(cfg: AblateConfig) -> Path:
+    """``<output_dir>/data``: where a preset builds its tokenizer and records its dataset."""
+    return Path(cfg.output_dir) / "data"
+
+
+def preset_of(cfg: AblateConfig) -> Preset | None:
+    return get_preset(cfg.preset) if cfg.preset is not None else None
+
+
+def tokenizer_dir(cfg: AblateConfig) -> Path:
+    """The local tokenizer (pi0.5) or tiny Qwen3-VL processor (StarVLA) of the preset."""
+    preset = preset_of(cfg)
+    if preset is None:
+        raise AblateConfigError("the study has no --preset, so it builds no tokenizer")
+    try:
+        return data_dir(cfg) / tiny_tokenizer(preset, cfg.policy).directory
+    except ValueError as e:
+        raise AblateConfigError(str(e)) from None
+
+
+def apply_preset(cfg: AblateConfig) -> None:
+    """Fill the dataset and the pass-through defaults of ``cfg.preset`` (explicit flags win)."""
+    preset = preset_of(cfg)
+    if preset is None or cfg.output_dir is None:
+        return
+    if cfg.dataset.repo_id is None:
+        cfg.dataset.repo_id = preset.repo_id
+        cfg.dataset.root = data_dir(cfg) / preset.dataset_dir
+    train = [*preset.train, f"--policy.tokenizer_name={tokenizer_dir(cfg)}"]
+    train += tiny_tokenizer(preset, cfg.policy).train
+    cfg.train_args = [*train, *cfg.train_args]
+    cfg.eval_args = [*preset.eval, *cfg.eval_args]
+    cfg.analyze_args = [*preset.analyze, *cfg.analyze_args]

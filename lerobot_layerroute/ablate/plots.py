@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_layerroute.diagnostics.plots import UNAVAILABLE_COLOR, UNAVAILABLE_HATCH, UNAVAILABLE_LABEL
+
 
 def _pyplot():
     import matplotlib
@@ -29,6 +31,19 @@ def _matrix(dists: Mapping[str, Sequence[float]] | None, bins: Sequence[str]) ->
     if not dists or any(b not in dists or dists[b] is None for b in bins):
         return None
     return np.stack([np.asarray(dists[b], dtype=float) for b in bins], axis=1)  # [slots, bins]
+
+
+def _mask_unavailable(
+    m: np.ndarray, support: Mapping[str, Sequence[int]] | None, bins: Sequence[str]
+) -> np.ndarray:
+    """NaN in the cells a bin cannot read (``bin_support``: pi0.5's causal memory), not 0.00."""
+    if not support:
+        return m
+    out = np.full_like(m, np.nan)
+    for j, b in enumerate(bins):
+        readable = [int(k) for k in support.get(b, range(m.shape[0]))]
+        out[readable, j] = m[readable, j]
+    return out
 
 
 def _final_summaries(row: Mapping[str, Any]) -> list[Mapping[str, Any]]:
@@ -62,16 +77,29 @@ def plot_variant_heatmap(row: Mapping[str, Any], path: Path, policy: str = "") -
             panels.append((task, np.mean(mats, axis=0)))
     if not panels:
         return None
+    support = summaries[0].get("bin_support")
+    panels = [(title, _mask_unavailable(m, support, bins)) for title, m in panels]
     plt = _pyplot()
-    vmax = max(float(m.max()) for _, m in panels)
+    vmax = max(max(float(np.nanmax(m)) for _, m in panels if np.isfinite(m).any()), 1e-6)
     fig, axes = plt.subplots(1, len(panels), figsize=(2.6 * len(panels) + 1.2, 3.0), squeeze=False)
     image = None
     for ax, (title, m) in zip(axes[0], panels):
-        image = ax.imshow(m, cmap="viridis", vmin=0.0, vmax=vmax, aspect="auto", origin="lower")
+        cmap = plt.get_cmap("viridis").with_extremes(bad=UNAVAILABLE_COLOR)
+        image = ax.imshow(
+            np.ma.masked_invalid(m), cmap=cmap, vmin=0.0, vmax=vmax, aspect="auto", origin="lower"
+        )
         ax.set_xticks(range(len(bins)), bins, fontsize=7)
         ax.set_yticks(range(len(slots)), slots, fontsize=7)
         ax.set_title(title, fontsize=8)
         for (i, j), v in np.ndenumerate(m):
+            if np.isnan(v):  # unavailable: hatched, "n/a"
+                ax.add_patch(
+                    plt.Rectangle(
+                        (j - 0.5, i - 0.5), 1, 1, fill=False, hatch=UNAVAILABLE_HATCH, edgecolor="0.6", lw=0
+                    )
+                )
+                ax.text(j, i, UNAVAILABLE_LABEL, ha="center", va="center", fontsize=5, color="0.3")
+                continue
             ax.text(
                 j, i, f"{v:.2f}", ha="center", va="center", fontsize=5, color="w" if v < vmax / 2 else "k"
             )

@@ -1,4 +1,4 @@
-"""``--preset=fetch_tiny``: the ablation study that runs on a CPU (``make study``).
+"""``--preset=fetch_tiny``: the ablation study that runs on a CPU (``make study``), as data.
 
 Three Fetch tasks with scripted experts (Reach, Push, PickAndPlace), each with its own
 instruction, recorded into one dataset by ``lerobot-layerroute-record --env.task=A,B,C`` (the
@@ -7,20 +7,19 @@ tokenizer, both built under ``<output_dir>/data`` when missing; the policy setti
 demo's (:mod:`lerobot_layerroute.demo`: chunk 5, 3 actions executed, lr 1e-3, the Fetch state
 without its velocity terms, one torch thread per process).
 
-The defaults below are study flags placed *before* the command line's, so every one of them
-can be overridden (``--steps=300``, ``--seeds=7``, ``--dataset.repo_id=...``).
+A :class:`Preset` is plain data (issue 22): its study flags are placed *before* the command
+line's, so every one of them can be overridden (``--steps=300``, ``--seeds=7``,
+``--dataset.repo_id=...``); :func:`~.config.apply_preset` fills the rest into a config and
+:mod:`.prepare` builds the tokenizer and records the dataset. This module imports nothing
+of the package.
 """
 
 from __future__ import annotations
 
-import shutil
-import subprocess
-import sys
-from pathlib import Path
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field
 
-if TYPE_CHECKING:
-    from .config import AblateConfig
+#: The one preset of ``make study``.
+FETCH_TINY = "fetch_tiny"
 
 FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4")
 FETCH_REPO_ID = "local/fetch3"
@@ -65,35 +64,80 @@ TINY_EVAL = ["--policy.device=cpu", "--env.state_velocities=false", "--eval.use_
 TINY_ANALYZE = ["--device=cpu"]
 
 
+@dataclass(frozen=True)
+class TinyTokenizer:
+    """The local tokenizer a policy type trains with at ``--policy.preset=tiny``.
+
+    ``builder``: the :mod:`lerobot_layerroute.fixtures` function that writes it
+    (``build_tiny_tokenizer`` or ``build_tiny_qwen3_vl``), called as
+    ``builder(directory, **{texts_arg: instructions}, **options)``; ``directory``: its folder
+    under the preset's data; ``train``: further training flags it needs.
+    """
+
+    builder: str
+    directory: str
+    train: tuple[str, ...] = ()
+    texts_arg: str = "texts"
+    options: tuple[tuple[str, object], ...] = ()
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A study preset: its flags, pass-through defaults, tokenizers and recorded dataset."""
+
+    name: str
+    study: tuple[str, ...]
+    train: tuple[str, ...]
+    eval: tuple[str, ...]
+    analyze: tuple[str, ...]
+    #: Policy type -> its tiny tokenizer (a type missing here is refused by name).
+    tokenizers: dict[str, TinyTokenizer] = field(default_factory=dict)
+    #: The recorded dataset: its repo id, its folder under ``<output_dir>/data`` and the
+    #: ``lerobot-layerroute-record`` flags.
+    repo_id: str = FETCH_REPO_ID
+    dataset_dir: str = "fetch3"
+    record: tuple[str, ...] = ()
+
+
+PRESETS: dict[str, Preset] = {
+    FETCH_TINY: Preset(
+        name=FETCH_TINY,
+        study=tuple(FETCH_TINY_STUDY),
+        train=tuple(TINY_TRAIN),
+        eval=tuple(TINY_EVAL),
+        analyze=tuple(TINY_ANALYZE),
+        tokenizers={
+            "pi05_layerroute": TinyTokenizer(
+                "build_tiny_tokenizer", "tokenizer", ("--policy.tokenizer_max_length=32",)
+            ),
+            "starvla_layerroute": TinyTokenizer(
+                "build_tiny_qwen3_vl", "qwen3_vl", texts_arg="vocab_texts", options=(("save_weights", False),)
+            ),
+        },
+        record=tuple(FETCH_RECORD),
+    ),
+}
+
+
+def get_preset(name: str) -> Preset:
+    """The preset ``name`` (``--preset``), or a ``ValueError`` naming the choices."""
+    if name not in PRESETS:
+        raise ValueError(f"--preset={name!r}; expected one of {', '.join(PRESETS)}.")
+    return PRESETS[name]
+
+
 def preset_study_defaults(preset: str) -> list[str]:
-    if preset == "fetch_tiny":
-        return list(FETCH_TINY_STUDY)
-    raise ValueError(f"Unknown preset {preset!r}.")
+    return list(get_preset(preset).study)
 
 
-def data_dir(cfg: AblateConfig) -> Path:
-    return Path(cfg.output_dir) / "data"
-
-
-def tokenizer_dir(cfg: AblateConfig) -> Path:
-    """The local tokenizer (pi0.5) or tiny Qwen3-VL processor (StarVLA) of the preset."""
-    name = "qwen3_vl" if cfg.policy.startswith("starvla") else "tokenizer"
-    return data_dir(cfg) / name
-
-
-def apply_preset(cfg: AblateConfig) -> None:
-    """Fill the dataset and the pass-through defaults of ``cfg.preset`` (explicit flags win)."""
-    if cfg.preset != "fetch_tiny" or cfg.output_dir is None:
-        return
-    if cfg.dataset.repo_id is None:
-        cfg.dataset.repo_id = FETCH_REPO_ID
-        cfg.dataset.root = data_dir(cfg) / "fetch3"
-    train = [*TINY_TRAIN, f"--policy.tokenizer_name={tokenizer_dir(cfg)}"]
-    if cfg.policy.startswith("pi05"):
-        train.append("--policy.tokenizer_max_length=32")
-    cfg.train_args = [*train, *cfg.train_args]
-    cfg.eval_args = [*TINY_EVAL, *cfg.eval_args]
-    cfg.analyze_args = [*TINY_ANALYZE, *cfg.analyze_args]
+def tiny_tokenizer(preset: Preset, policy: str) -> TinyTokenizer:
+    """The tokenizer ``policy`` trains with in ``preset`` (a clear error for another type)."""
+    if policy not in preset.tokenizers:
+        raise ValueError(
+            f"--preset={preset.name} has no tiny tokenizer for --policy={policy}; it covers "
+            f"{', '.join(preset.tokenizers)} (give --train.policy.tokenizer_name and --dataset.* instead)."
+        )
+    return preset.tokenizers[policy]
 
 
 def instructions() -> list[str]:
@@ -101,60 +145,3 @@ def instructions() -> list[str]:
     from lerobot_layerroute.envs.tasks import TASKS
 
     return sorted({spec.instruction for spec in TASKS.values()})
-
-
-def record_command(cfg: AblateConfig) -> list[str]:
-    from .plan import console_script
-
-    return [
-        console_script("lerobot-layerroute-record"),
-        f"--env.task={','.join(cfg.tasks)}",
-        *FETCH_RECORD,
-        f"--root={cfg.dataset.root}",
-        f"--repo_id={cfg.dataset.repo_id}",
-        f"--num_episodes={cfg.record_episodes}",
-        "--seed=0",
-        "--image_format=image",
-    ]
-
-
-def prepare(cfg: AblateConfig, env: dict[str, str], log) -> None:
-    """Build the tokenizer and record the dataset of the preset when they are missing."""
-    if cfg.preset != "fetch_tiny":
-        return
-    tok = tokenizer_dir(cfg)
-    if cfg.dry_run:
-        log(f"[ablate] (dry run) tokenizer: {tok}{' (exists)' if tok.is_dir() else ' (to build)'}")
-    elif not (tok / "tokenizer_config.json").is_file() and not (tok / "preprocessor_config.json").is_file():
-        log(f"[ablate] building the local tokenizer in {tok}")
-        if tok.exists():
-            shutil.rmtree(tok)
-        if cfg.policy.startswith("starvla"):
-            from lerobot_layerroute.fixtures import build_tiny_qwen3_vl
-
-            build_tiny_qwen3_vl(tok, vocab_texts=instructions(), save_weights=False)
-        else:
-            from lerobot_layerroute.fixtures import build_tiny_tokenizer
-
-            build_tiny_tokenizer(tok, texts=instructions())
-    root = Path(cfg.dataset.root) if cfg.dataset.root is not None else None
-    if root is None or root != data_dir(cfg) / "fetch3":
-        return  # a dataset of the user's
-    cmd = record_command(cfg)
-    if (root / "meta" / "info.json").is_file():
-        return
-    if cfg.dry_run:
-        log("[ablate] (dry run) record the dataset:\n  $ " + " ".join(cmd))
-        return
-    if root.exists():
-        shutil.rmtree(root)  # an interrupted recording
-    root.parent.mkdir(parents=True, exist_ok=True)
-    log_path = data_dir(cfg) / "record.log"
-    log(f"[ablate] recording {cfg.record_episodes} expert episodes of each of {', '.join(cfg.tasks)}")
-    log("  $ " + " ".join(cmd) + f"\n  (log: {log_path})")
-    with open(log_path, "w") as out:
-        rc = subprocess.run(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, check=False).returncode
-    if rc != 0:
-        tail = "".join(log_path.read_text(errors="replace").splitlines(True)[-15:])
-        print(tail, file=sys.stderr)
-        raise RuntimeError(f"lerobot-layerroute-record failed (exit {rc}); full log: {log_path}")

@@ -126,6 +126,7 @@ def routing_summary(report_file: Path) -> dict[str, Any] | None:
         "bin_names": bins,
         "slot_names": r.get("slot_names"),
         "bin_dist": r.get("bin_dist"),
+        "bin_support": r.get("bin_support"),
         "tasks": tasks,
         "samples": result.get("samples"),
         "figures": result.get("figures"),

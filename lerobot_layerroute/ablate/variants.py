@@ -24,8 +24,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from lerobot_layerroute.bench.policies import VARIANTS as COMPONENT_SWITCHES
-
 if TYPE_CHECKING:  # the routing package imports torch: loaded only to validate
     from lerobot_layerroute.routing.config import RoutingConfig
 
@@ -75,22 +73,22 @@ class Variant:
         return RoutingConfig(router=self.router, reread=self.reread, route=self.route)
 
 
-def _component(name: str, label: str) -> Variant:
-    return Variant(name, label, **COMPONENT_SWITCHES[name])
+def _component(name: str, label: str, router: bool, reread: bool) -> Variant:
+    return Variant(name, label, router=router, reread=reread)
 
 
 def _routed(name: str, label: str, route: str, reread: bool = True) -> Variant:
     return Variant(name, label, router=True, reread=reread, route=route)
 
 
-#: Every variant by name; the first four are ``lerobot_layerroute.bench.policies.VARIANTS``.
+#: Every variant by name: the one variant table (issue 22); the first four are Table 6's components.
 VARIANTS: dict[str, Variant] = {
     v.name: v
     for v in (
-        _component("static", "static interface"),
-        _component("router-only", "VLM router only"),
-        _component("reread-only", "action-state reread only"),
-        _component("full", "VLM router + action-state reread"),
+        _component("static", "static interface", router=False, reread=False),
+        _component("router-only", "VLM router only", router=True, reread=False),
+        _component("reread-only", "action-state reread only", router=False, reread=True),
+        _component("full", "VLM router + action-state reread", router=True, reread=True),
         _routed("uniform", "uniform route", "uniform"),
         _routed("shallow", "forced shallow route", "shallow"),
         _routed("middle", "forced middle route", "middle"),
@@ -100,6 +98,14 @@ VARIANTS: dict[str, Variant] = {
         _routed("initial", "initial-state route", "initial"),
         _routed("static-mixture", "static mixture (no action reread)", "static_mixture", reread=False),
     )
+}
+
+
+#: Table 6's component variants as ``RoutingConfig`` switches (``lerobot-layerroute-bench --variant``),
+#: in the bench's order; derived from :data:`VARIANTS`.
+COMPONENT_SWITCHES: dict[str, dict[str, bool]] = {
+    name: {"router": VARIANTS[name].router, "reread": VARIANTS[name].reread}
+    for name in ("static", "reread-only", "router-only", "full")
 }
 
 

@@ -191,7 +191,7 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument(
                 "--compile",
                 action="store_true",
-                help="torch.compile every variant's denoising step (compile_denoise_step=true)",
+                help="torch.compile every variant's whole sampling: prefix pass and denoising loop (compile_sampling=true)",
             )
             p.add_argument("--compile-mode", default="default", help="torch.compile mode (with --compile)")
             p.add_argument(

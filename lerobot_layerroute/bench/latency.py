@@ -5,7 +5,7 @@ then 100 timed ones; we report the median (and mean) of the timed runs. All vari
 built in one process from the same base weights (the routed ones add their LayerRoute
 parameters), and timed in interleaved rounds so that machine load affects them alike;
 Python's cyclic GC is paused during the timed inferences. ``--compile`` compiles every
-variant's denoising step alike.
+variant's whole sampling alike (``compile_sampling``: the prefix pass and the denoising loop).
 
 Where the policy's benchmark module offers ``build_lerobot_policy`` (pi0.5), a ``lerobot``
 row times LeRobot's own policy on the static variant's weights, run as LeRobot runs it:
@@ -108,7 +108,8 @@ INPUT_FEATURES = {
 OUTPUT_FEATURES = {"action": ((7,), "ACTION")}
 
 
-def _features(spec: dict[str, tuple[tuple[int, ...], str]]):
+def policy_features(spec: dict[str, tuple[tuple[int, ...], str]]):
+    """LeRobot ``PolicyFeature``s of a ``{key: (shape, FeatureType name)}`` table (e.g. ``INPUT_FEATURES``)."""
     from lerobot.configs import FeatureType, PolicyFeature
 
     return {key: PolicyFeature(FeatureType[kind], shape) for key, (shape, kind) in spec.items()}
@@ -157,10 +158,10 @@ def build_variants(
             workdir,
             device=device,
             inference_cache=inference_cache,
-            compile_denoise_step=compile_step,
+            compile_sampling=compile_step,
             compile_mode=compile_mode,
-            input_features=_features(INPUT_FEATURES),
-            output_features=_features(OUTPUT_FEATURES),
+            input_features=policy_features(INPUT_FEATURES),
+            output_features=policy_features(OUTPUT_FEATURES),
             **local,
         )
         if prepare is not None:
@@ -266,8 +267,8 @@ def measure_latency(
 ) -> list[dict[str, float | str]]:
     """Median latencies and ratios to static (and to LeRobot's policy), one dict per row.
 
-    ``compile_step`` compiles every variant's denoising step alike (the first warm-up
-    inference of each variant pays the compilation), and LeRobot's policy with its own
+    ``compile_step`` compiles every variant's whole sampling alike (``compile_sampling``; the
+    first warm-up inference of each variant pays the compilation), and LeRobot's policy with its own
     ``compile_model`` in the same ``compile_mode``. ``lerobot`` adds the ``lerobot`` row
     where the policy has a LeRobot counterpart (pi0.5).
     """

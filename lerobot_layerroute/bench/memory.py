@@ -23,10 +23,15 @@
   is laid out explicitly, as the engines lay it out:
 
   - DDP: float32 parameters and gradients, AdamW's two moments (4 + 4 + 8 bytes per
-    parameter), the AdamW foreach step's temporary (4 bytes), and DDP's all-reduce buckets,
-    a flat copy of every gradient (``gradient_as_bucket_view=False``, Accelerate's default:
-    "communication"). ``bf16``/``fp16`` is autocast: weights stay float32, matmuls run in
-    bf16 and autocast caches the bf16 weight copies while the forward runs.
+    parameter) and DDP's all-reduce buckets, flat gradient-sized buffers. With
+    ``gradient_as_bucket_view=False`` (PyTorch's and Accelerate's default) the buckets are a
+    second copy of every gradient ("communication"); with ``True`` (the paper's pi0.5 recipe,
+    ``--trainer.ddp_gradient_as_bucket_view``) the gradients are views of the buckets: each
+    fresh gradient lives only until DDP copies it into its bucket, and the buckets count as
+    the gradients. AdamW's step (``--trainer.adamw_implementation``) keeps temporaries of a
+    parameter group's size (``foreach``, PyTorch's default on a GPU), of one parameter
+    (``for_loop``) or none (``fused``). ``bf16``/``fp16`` is autocast: weights stay float32,
+    matmuls run in bf16 and autocast caches the bf16 weight copies while the forward runs.
   - ZeRO-2 (DeepSpeed's ``DeepSpeedZeroOptimizer``, bf16): bf16 parameters (buffers stay
     float32), and per rank 1/world of the float32 master weights and of AdamW's moments
     ("optimizer"), a bf16 partition of the averaged gradients (the rank that keeps the most,
@@ -66,6 +71,8 @@ from torch.distributed._tools.mem_tracker import MemTracker, _MemRefType
 from torch.utils import _pytree as pytree
 from torch.utils._python_dispatch import TorchDispatchMode, _disable_current_modes
 
+from lerobot_layerroute.training.optim import adamw_kwargs
+
 from .policies import benchmark_module
 
 STRATEGIES = ("ddp", "zero2")
@@ -91,6 +98,11 @@ def usable_bytes(device_bytes: int) -> int:
 def required_device_bytes(peak: int) -> int:
     """The smallest device whose :func:`usable_bytes` hold ``peak``."""
     return -(-(peak + RESERVE_BYTES) * 100 // (100 - RESERVE_PERCENT))
+
+
+#: DDP settings of the paper's pi0.5 recipe (recipes/launch.sh: ``--trainer.ddp_gradient_as_bucket_view=true
+#: --trainer.adamw_implementation=fused``, issue 23), the planner's defaults.
+PAPER_DDP: dict[str, Any] = {"gradient_as_bucket_view": True, "adamw_implementation": "fused"}
 
 
 #: The parts of a training plan's peak, in bytes (``MemoryPlan`` fields).
@@ -120,6 +132,8 @@ class MemoryPlan:
     peak_phase: str  # forward, backward or optimizer
     measured: bool = False  # True: real tensors on the CPU; False: planned on fake tensors
     notes: tuple[str, ...] = ()  # the policy's caveats for this strategy (``MEMORY_NOTES``)
+    gradient_as_bucket_view: bool = False  # DDP's gradients are views of its buckets (world size > 1)
+    adamw_implementation: str = "foreach"  # DDP's AdamW step: foreach, fused or for_loop (ZeRO-2: foreach)
 
     def fits(self, device_bytes: int) -> bool:
         """Whether the peak fits a device of ``device_bytes`` (:func:`usable_bytes`)."""
@@ -361,18 +375,31 @@ class _Step:
     hooks: list[Any] = field(default_factory=list)
     unused_state: int = 0  # bytes of prefilled optimizer state no step uses
     half_autocast: bool = False  # ZeRO-2: autocast over half parameters (the policy's benchmark asks)
+    gradient_as_bucket_view: bool = False  # DDP: the gradients are views of the buckets
+    adamw_implementation: str = "foreach"  # DDP: the AdamW step's kernels (ADAMW_IMPLEMENTATIONS)
+    views: dict[int, torch.Tensor] = field(default_factory=dict)  # DDP bucket views, by id(param)
+    reduced: list[nn.Parameter] = field(default_factory=list)  # DDP: parameters whose gradient is in a bucket
 
     def setup(self, groups: list[list[nn.Parameter]]) -> None:
         self.params = [p for g in groups for p in g]
         if self.strategy == "ddp":
-            opt = torch.optim.AdamW([{"params": g} for g in groups], lr=1e-4, foreach=True)
+            opt = torch.optim.AdamW(
+                [{"params": g} for g in groups], lr=1e-4, **adamw_kwargs(self.adamw_implementation)
+            )
             _prefill_adamw(opt)
             self.optimizers = [opt]
             self.tracker.track_external(opt)
-            if self.world_size > 1:  # DDP's buckets: a flat copy of every gradient
+            if self.world_size > 1:  # DDP's buckets: flat gradient-sized buffers
                 bucket = torch.empty(sum(p.numel() for p in self.params), dtype=self.params[0].dtype)
                 self.buckets = [bucket]
-                self.tracker.track_as(_MemRefType.OTH, bucket)
+                if self.gradient_as_bucket_view:  # the buckets hold the gradients themselves
+                    self.tracker.track_as(_MemRefType.GRAD, bucket)
+                    offset = 0
+                    for p in self.params:
+                        self.views[id(p)] = bucket[offset : offset + p.numel()].view_as(p)
+                        offset += p.numel()
+                else:  # a second copy of every gradient
+                    self.tracker.track_as(_MemRefType.OTH, bucket)
             return
         sizes, self.grad_partition = zero2_partitions(
             [[p.numel() for p in g] for g in groups], self.world_size
@@ -393,7 +420,18 @@ class _Step:
         return contextlib.nullcontext()
 
     def before_backward(self) -> None:
-        if self.strategy != "zero2":
+        if self.strategy == "ddp":
+            if self.views:  # DDP's reducer copies each fresh gradient into its bucket view
+
+                def into_bucket(p: nn.Parameter) -> None:
+                    # The copy into the (allocated) bucket adds nothing and is left out: under
+                    # FakeTensorMode a copy_ keeps its source alive, which the real one frees.
+                    self.reduced.append(p)
+                    p.grad = None  # DDP then points .grad at the view (done before the step, below)
+
+                self.hooks = [
+                    p.register_post_accumulate_grad_hook(into_bucket) for p in self.params if p.requires_grad
+                ]
             return
         dtype = self.half or torch.float32
         self.buckets = [
@@ -411,6 +449,8 @@ class _Step:
 
     def optimizer_step(self) -> None:
         if self.strategy == "ddp":
+            for p in self.reduced:  # .grad is the bucket view: no memory of its own
+                p.grad = self.views[id(p)]
             grads = [p for p in self.params if p.grad is not None]
             # AdamW never makes state for parameters that get no gradient (e.g. pi0.5's unused
             # LM heads): the prefilled state of those was there all along, a constant to drop.
@@ -421,6 +461,8 @@ class _Step:
             torch.nn.utils.clip_grad_norm_(grads, 1.0, foreach=True)
             opt.step()
             opt.zero_grad(set_to_none=True)
+            for hook in self.hooks:
+                hook.remove()
             return
         for hook in self.hooks:
             hook.remove()
@@ -477,6 +519,8 @@ def _training_step(
     prompt_tokens: int | None,
     reduce_bucket_size: int,
     overlap_comm: bool,
+    gradient_as_bucket_view: bool,
+    adamw_implementation: str,
     fake: bool,
 ) -> MemoryPlan:
     _check(strategy, mixed_precision, micro_batch, world_size)
@@ -501,6 +545,7 @@ def _training_step(
     tracker.track_as(_MemRefType.ACT, *_tensors(inputs))
     step = _Step(tracker, strategy, world_size, half, reduce_bucket_size, overlap_comm)
     step.half_autocast = bool(getattr(workloads, "MEMORY_HALF_AUTOCAST", False))  # see its docs
+    step.gradient_as_bucket_view, step.adamw_implementation = gradient_as_bucket_view, adamw_implementation
     peaks: list[tuple[str, int]] = []
     gc.collect()
     with _modes(mode, tracker):
@@ -536,6 +581,8 @@ def _training_step(
         peak_phase=_phase_of(tracker, peaks),
         measured=not fake,
         notes=tuple(n for n in [getattr(workloads, "MEMORY_NOTES", {}).get(strategy)] if n),
+        gradient_as_bucket_view=gradient_as_bucket_view and strategy == "ddp" and world_size > 1,
+        adamw_implementation=adamw_implementation if strategy == "ddp" else "foreach",
     )
 
 
@@ -552,13 +599,18 @@ def plan_training(
     prompt_tokens: int | None = None,
     reduce_bucket_size: int = REDUCE_BUCKET_SIZE,
     overlap_comm: bool = True,
+    gradient_as_bucket_view: bool = PAPER_DDP["gradient_as_bucket_view"],
+    adamw_implementation: str = PAPER_DDP["adamw_implementation"],
 ) -> MemoryPlan:
     """The planned per-GPU peak of one training step of ``policy`` (``pi05`` / ``starvla``).
 
     ``strategy``: ``ddp`` (world size 1: one process, no buckets) or ``zero2`` (DeepSpeed
     ZeRO-2); ``mixed_precision``: ``bf16`` (the recipes'), ``fp16`` or ``no``; ``cameras`` and
     ``prompt_tokens`` default to the policy's benchmark batch (pi0.5: 2 cameras, 200
-    tokens; StarVLA-pi: 2 cameras, 48 text tokens). No GPU; about 30-60 s at full size.
+    tokens; StarVLA-pi: 2 cameras, 48 text tokens). ``gradient_as_bucket_view`` and
+    ``adamw_implementation`` are DDP's (``--trainer.ddp_gradient_as_bucket_view``,
+    ``--trainer.adamw_implementation``); they default to the paper's pi0.5 recipe
+    (:data:`PAPER_DDP`), as the other defaults do. No GPU; about 30-60 s at full size.
     """
     return _training_step(
         policy,
@@ -572,6 +624,8 @@ def plan_training(
         prompt_tokens=prompt_tokens,
         reduce_bucket_size=reduce_bucket_size,
         overlap_comm=overlap_comm,
+        gradient_as_bucket_view=gradient_as_bucket_view,
+        adamw_implementation=adamw_implementation,
         fake=True,
     )
 
@@ -586,6 +640,8 @@ def measure_training(policy: str, preset: str = "tiny", **settings: Any) -> Memo
     settings.setdefault("prompt_tokens", None)
     settings.setdefault("reduce_bucket_size", REDUCE_BUCKET_SIZE)
     settings.setdefault("overlap_comm", True)
+    settings.setdefault("gradient_as_bucket_view", PAPER_DDP["gradient_as_bucket_view"])
+    settings.setdefault("adamw_implementation", PAPER_DDP["adamw_implementation"])
     return _training_step(policy, preset, fake=False, **settings)
 
 

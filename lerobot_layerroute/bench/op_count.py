@@ -10,8 +10,10 @@ are counted without weights, on any machine.
 The count is of eager execution as dispatched on ``meta``: a composite operator counts as
 its decomposition (``rms_norm`` as five operators, as it runs on the CPU), except the
 functions in :data:`FUSED_FUNCTIONS`, one fused kernel on the CPU and CUDA that ``meta``
-runs decomposed, which count once. ``torch.compile`` fuses pointwise operators, so a
-compiled step launches fewer kernels than counted here.
+runs decomposed, which count once. Their outputs take the memory layout the fused kernels
+give (:func:`fused_layout`), so that what follows them counts as it runs on a device.
+``torch.compile`` fuses pointwise operators, so a compiled step launches fewer kernels than
+counted here.
 """
 
 from __future__ import annotations
@@ -81,6 +83,28 @@ class OpCounterMode(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
+def fused_layout(name: str, args: tuple, result):
+    """``result`` in the memory layout the fused kernel gives (computed while not counted).
+
+    The CPU's and CUDA's fused attention kernels write their output [B, H, T, d] in the
+    query's layout: for the usual ``q = x.view(B, T, H, d).transpose(1, 2)``, as [B, T, H, d],
+    so the output's ``transpose(1, 2).reshape(B, T, H d)`` is a view. ``meta``'s decomposition
+    returns it contiguous, where that reshape would count a copy no device makes.
+    """
+    query = args[0] if args else None
+    if (
+        name == "scaled_dot_product_attention"
+        and isinstance(result, torch.Tensor)
+        and isinstance(query, torch.Tensor)
+        and result.dim() == 4
+        and query.shape[:-1] == result.shape[:-1]
+        and query.transpose(1, 2).is_contiguous()
+        and not result.transpose(1, 2).is_contiguous()
+    ):
+        return result.transpose(1, 2).contiguous().transpose(1, 2)
+    return result
+
+
 class _FusedFunctionCounter(TorchFunctionMode):
     """Counts each call of a :data:`FUSED_FUNCTIONS` entry once, not the operators inside it."""
 
@@ -95,6 +119,6 @@ class _FusedFunctionCounter(TorchFunctionMode):
         self.counter.counts[name] += 1
         self.counter._inside_fused += 1
         try:
-            return func(*args, **(kwargs or {}))
+            return fused_layout(name, args, func(*args, **(kwargs or {})))
         finally:
             self.counter._inside_fused -= 1

@@ -13,15 +13,10 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
-SUFFIX = "_layerroute"
+#: Table 6's component variants, as ``RoutingConfig`` switches: the ablation's one variant table.
+from lerobot_layerroute.ablate.variants import COMPONENT_SWITCHES as VARIANTS
 
-#: Table 6's component variants, as ``RoutingConfig`` switches.
-VARIANTS: dict[str, dict[str, bool]] = {
-    "static": {"router": False, "reread": False},
-    "reread-only": {"router": False, "reread": True},
-    "router-only": {"router": True, "reread": False},
-    "full": {"router": True, "reread": True},
-}
+SUFFIX = "_layerroute"
 
 
 def policy_names() -> list[str]:

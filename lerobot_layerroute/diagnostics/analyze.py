@@ -7,7 +7,8 @@
 Runs the policy's inference (its own pre-processor, every denoising step recorded) over
 dataset frames, groups the router weights into suites (by task string by default, or by a
 JSON ``{"suite": {"tasks": [...]} | {"episodes": [...]}}`` file), and writes
-``routing_report.json`` plus the heatmap PNGs (aggregate, per suite, site diagnostics).
+``routing_report.json`` plus the heatmap PNGs (aggregate, per suite, site diagnostics) and
+``routing_heatmap.csv`` (``nan`` in the cells a bin cannot read: pi0.5's causal memory).
 """
 
 from __future__ import annotations
@@ -121,6 +122,9 @@ def analyze(
     }
     if layout.groups:
         figures["site_diagnostics"] = str(plot_site_diagnostics(report, out / "routing_sites.png"))
+    heatmap_csv = out / "routing_heatmap.csv"  # "nan": a cell the bin cannot read, not a 0
+    heatmap_csv.write_text(report.heatmap_csv())
+    figures["heatmap_csv"] = str(heatmap_csv)
     result = {
         "policy_path": str(policy_path),
         "dataset": dataset_repo_id,

@@ -128,6 +128,17 @@ class BinLayout:
                 support.update(range(self.num_slots))
         return sorted(support)
 
+    def availability(self) -> np.ndarray:
+        """``[slots, bins]`` booleans: whether some site of the bin can read the slot.
+
+        False cells are structurally unavailable (pi0.5's online causal memory: V2..V6 are not
+        yet written when E1 routes), not measured zeros; heatmaps mark them ``n/a`` (issue 22).
+        """
+        out = np.zeros((self.num_slots, len(self.bins)), dtype=bool)
+        for j, b in enumerate(self.bins):
+            out[self.bin_support(b), j] = True
+        return out
+
     def uniform_dist(self, bin_name: str, num_candidates: Mapping[int, int] | None = None) -> np.ndarray:
         """The bin's slot distribution when every site routes uniformly over its candidates.
 

@@ -12,8 +12,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
 from .report import MetricMargin, RoutingReport
 from .stats import as_array
@@ -39,16 +41,38 @@ def _save(fig: Figure, path: str | Path, dpi: int) -> Path:
     return path
 
 
-def _draw_heatmap(ax: Any, matrix: np.ndarray, cols: Sequence[str], rows: Sequence[str], vmax: float) -> Any:
-    im = ax.imshow(matrix, cmap="viridis", vmin=0.0, vmax=vmax, aspect="auto")
+#: How a cell a bin cannot read is drawn: grey, hatched, labelled (issue 22: not a measured 0.00).
+UNAVAILABLE_COLOR = "0.85"
+UNAVAILABLE_HATCH = "///"
+UNAVAILABLE_LABEL = "n/a"
+
+
+def draw_heatmap(ax: Any, matrix: np.ndarray, cols: Sequence[str], rows: Sequence[str], vmax: float) -> Any:
+    """Annotated heatmap; NaN cells (unavailable: no site of the bin can read the slot) are
+    drawn grey and hatched with the label ``n/a`` instead of a value."""
+    unavailable = np.isnan(matrix)
+    cmap = colormaps["viridis"].with_extremes(bad=UNAVAILABLE_COLOR)
+    im = ax.imshow(np.ma.masked_invalid(matrix), cmap=cmap, vmin=0.0, vmax=vmax, aspect="auto")
     ax.set_xticks(range(len(cols)), labels=list(cols))
     ax.set_yticks(range(len(rows)), labels=list(rows))
     for i in range(matrix.shape[0]):
         for j in range(matrix.shape[1]):
+            if unavailable[i, j]:
+                ax.add_patch(
+                    Rectangle(
+                        (j - 0.5, i - 0.5), 1, 1, fill=False, hatch=UNAVAILABLE_HATCH, edgecolor="0.6", lw=0
+                    )
+                )
+                ax.text(j, i, UNAVAILABLE_LABEL, ha="center", va="center", fontsize=7, color="0.3")
+                continue
             v = matrix[i, j]
             color = "black" if v > 0.6 * vmax else "white"
             ax.text(j, i, f"{v:.2f}", ha="center", va="center", fontsize=7, color=color)
     return im
+
+
+def _vmax(*matrices: np.ndarray) -> float:
+    return max(max(float(np.nanmax(m)) if np.isfinite(m).any() else 0.0 for m in matrices), 1e-6)
 
 
 def _mds_label(report: RoutingReport) -> str:
@@ -61,11 +85,12 @@ def _mds_label(report: RoutingReport) -> str:
 def plot_routing_heatmap(
     report: RoutingReport, path: str | Path, title: str | None = None, dpi: int = 120
 ) -> Path:
-    """Aggregate heatmap (Fig. 4): rows V1..V6, columns E1..L2, annotated weights, colorbar."""
-    matrix = report.matrix()
+    """Aggregate heatmap (Fig. 4): rows V1..V6, columns E1..L2, annotated weights, colorbar;
+    cells a bin cannot read (:meth:`RoutingReport.heatmap`) are hatched ``n/a``."""
+    matrix = report.heatmap()
     fig = Figure(figsize=(6.0, 4.0))
     ax = fig.add_subplot(1, 1, 1)
-    im = _draw_heatmap(ax, matrix, report.bin_names, report.slot_names, vmax=max(float(matrix.max()), 1e-6))
+    im = draw_heatmap(ax, matrix, report.bin_names, report.slot_names, vmax=_vmax(matrix))
     ax.set_xlabel("router bin")
     ax.set_ylabel("VLM layer")
     if title is None:
@@ -113,12 +138,12 @@ def plot_suite_heatmaps(
     """
     metrics = dict(metrics or {})
     n = len(report.suites)
-    vmax = max(float(max(report.matrix(u).max() for u in report.suites)), 1e-6)
+    vmax = _vmax(*(report.heatmap(u) for u in report.suites))
     fig = Figure(figsize=(3.2 * n + 1.0, 3.8))
     axes = [fig.add_subplot(1, n, i + 1) for i in range(n)]
     im = None
     for i, (ax, u) in enumerate(zip(axes, report.suites)):
-        im = _draw_heatmap(ax, report.matrix(u), report.bin_names, report.slot_names, vmax=vmax)
+        im = draw_heatmap(ax, report.heatmap(u), report.bin_names, report.slot_names, vmax=vmax)
         ax.set_title(suite_subtitle(report, u, metrics.get(u)), fontsize=9)
         ax.set_xlabel("router bin")
         if i == 0:

@@ -269,6 +269,24 @@ class RoutingReport:
         dists = self.bin_dist if suite is None else self.suite_bin_dist[suite]
         return np.stack([dists[b] for b in self.bin_names], axis=1)
 
+    def availability(self) -> np.ndarray:
+        """``[slots, bins]`` booleans: the cells some site of the bin can read (:attr:`bin_support`)."""
+        out = np.zeros((len(self.slot_names), len(self.bin_names)), dtype=bool)
+        for j, b in enumerate(self.bin_names):
+            out[list(self.bin_support[b]), j] = True
+        return out
+
+    def heatmap(self, suite: str | None = None) -> np.ndarray:
+        """:meth:`matrix` with the cells no site of the bin can read as NaN (unavailable, not 0.00)."""
+        return np.where(self.availability(), self.matrix(suite), np.nan)
+
+    def heatmap_csv(self, suite: str | None = None) -> str:
+        """The :meth:`heatmap` as CSV: a header of bins, one row per slot, ``nan`` where unavailable."""
+        rows = [",".join(["slot", *self.bin_names])]
+        for name, values in zip(self.slot_names, self.heatmap(suite)):
+            rows.append(",".join([name, *("nan" if np.isnan(v) else f"{v:.6f}" for v in values)]))
+        return "\n".join(rows) + "\n"
+
     def margin(self, suite: str, metric: str) -> MetricMargin:
         return self.suite_metrics[suite][metric]
 
@@ -294,6 +312,9 @@ class RoutingReport:
                 "bin_normalized_entropy": self.bin_normalized_entropy,
                 "bin_deficit": self.bin_deficit,
                 "bin_support": self.bin_support,
+                # [slots][bins], None where the bin cannot read the slot (not a measured 0).
+                "heatmap": self.heatmap(),
+                "suite_heatmaps": {u: self.heatmap(u) for u in self.suites},
                 "bin_dist_at_init": self.bin_dist_at_init,
                 "bin_entropy_at_init": self.bin_entropy_at_init,
                 "bins_with_choice": self.bins_with_choice,

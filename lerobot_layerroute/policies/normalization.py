@@ -1,6 +1,6 @@
 """Per-source normalisation of multi-source checkpoints (both policy types).
 
-A policy trained on a mixture (``--dataset.mixture``, :mod:`lerobot_layerroute.training.mixture`)
+A policy trained on a mixture (``--dataset.mixture``, :mod:`lerobot_layerroute.training.data`)
 keeps **every source's statistics** in its processor files: the preprocessor's
 :class:`MultiSourceNormalizerStep` (``layerroute_multi_source_normalizer``) and the
 postprocessor's :class:`MultiSourceUnnormalizerStep` (``layerroute_multi_source_unnormalizer``)
@@ -11,9 +11,14 @@ their config the source names, each source's own feature shapes and the policy's
 Each source is (un)normalised by LeRobot's own ``NormalizerProcessorStep`` /
 ``UnnormalizerProcessorStep`` with that source's statistics.
 
+Who normalises what is the batch contract's (:mod:`lerobot_layerroute.batch_contract`, whose
+keys and helpers both sides import):
+
 * Training: the mixture normalises every frame with its own source's statistics before it
-  is batched and marks the batch (``info["source_normalized"]``); the normaliser then passes
-  it through untouched.
+  is batched and declares it (:func:`~lerobot_layerroute.batch_contract.mark_source_normalized`);
+  the normaliser passes such a batch through untouched. The steps subclass the contract's
+  :class:`~lerobot_layerroute.batch_contract.PerSourceNormalizer`: the policy's explicit
+  statement, which the trainer requires of a mixture's preprocessor.
 * Evaluation / serving: one source's statistics normalise observations (state padded to the
   policy's size, ``<camera>_is_pad`` flags for cameras that source never had) and
   un-normalise actions (cut to that source's action size). Which source is decided by one
@@ -47,7 +52,6 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from lerobot.configs import FeatureType, NormalizationMode, PipelineFeatureType, PolicyFeature
 from lerobot.lerobot_types import EnvTransition, PolicyAction, TransitionKey
 from lerobot.processor import (
@@ -58,11 +62,15 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import ACTION
 
-#: Batch keys of the mixture contract (the training mixture writes them, the policies read them).
-SOURCE_INDEX = "source_index"
-ACTION_DIM_MASK = "action_dim_mask"
-PAD_SUFFIX = "_is_pad"
-SOURCE_NORMALIZED = "source_normalized"
+from ..batch_contract import (  # noqa: F401  (ACTION_DIM_MASK, SOURCE_INDEX: read by the policies)
+    ACTION_DIM_MASK,
+    SOURCE_INDEX,
+    PerSourceNormalizer,
+    camera_pad_key,
+    is_source_normalized,
+    meta_sources,
+    pad_last,
+)
 
 NORMALIZER = "layerroute_multi_source_normalizer"
 UNNORMALIZER = "layerroute_multi_source_unnormalizer"
@@ -113,11 +121,6 @@ def choose_norm_source(sources: Sequence[str], *named: str | None) -> str:
     raise missing_source_error(sources)
 
 
-def camera_pad_key(camera: str) -> str:
-    """The batch key flagging, per sample, that ``camera`` holds filler (a source without it)."""
-    return camera + PAD_SUFFIX
-
-
 def padded_cameras(batch: dict[str, Any], camera: str) -> torch.Tensor | None:
     """``[B]`` bool: True where ``camera`` is filler in ``batch``; None when the batch has no flag."""
     flag = batch.get(camera_pad_key(camera))
@@ -166,7 +169,7 @@ def mixture_digest(sources: list[str], stats: dict[str, dict[str, dict[str, Any]
 
 # --------------------------------------------------------------------------------- steps
 @dataclass
-class _MultiSourceStep(ProcessorStep):
+class _MultiSourceStep(ProcessorStep, PerSourceNormalizer):
     """Shared state of the two steps: one LeRobot (un)normaliser per source."""
 
     #: The policy's features (the padded sizes: what the network sees).
@@ -271,28 +274,11 @@ class _MultiSourceStep(ProcessorStep):
         return features
 
 
-def _prenormalized(transition: EnvTransition) -> bool:
-    info = transition.get(TransitionKey.INFO) or {}
-    flag = info.get(SOURCE_NORMALIZED) if isinstance(info, dict) else None
-    if flag is None:
-        return False
-    flag = torch.as_tensor(flag).bool()
-    if bool(flag.all()):
-        return True
-    if bool(flag.any()):
-        raise ValueError("A batch mixes frames normalised by their source with raw ones.")
-    return False
-
-
 def _batch_size(observation: dict[str, Any]) -> int:
     for value in observation.values():
         if isinstance(value, torch.Tensor) and value.ndim > 0:
             return int(value.shape[0])
     return 1
-
-
-def _pad_last(value: torch.Tensor, size: int) -> torch.Tensor:
-    return F.pad(value, (0, size - value.shape[-1])) if value.shape[-1] < size else value
 
 
 @ProcessorStepRegistry.register(name=NORMALIZER)
@@ -330,7 +316,7 @@ class MultiSourceNormalizerStep(_MultiSourceStep):
             )
 
     def __call__(self, transition: EnvTransition) -> EnvTransition:
-        if _prenormalized(transition):  # a training batch: each frame is normalised by its source
+        if is_source_normalized(transition.get(TransitionKey.INFO)):  # a training batch (batch_contract)
             return transition
         name = self.resolve()
         own = self.source_features[name]
@@ -344,11 +330,11 @@ class MultiSourceNormalizerStep(_MultiSourceStep):
                 if key not in own and key not in observation and camera_pad_key(key) not in observation:
                     observation[camera_pad_key(key)] = torch.ones(_batch_size(observation), dtype=torch.bool)
             elif ft.type is not FeatureType.ACTION and isinstance(observation.get(key), torch.Tensor):
-                observation[key] = _pad_last(observation[key], int(ft.shape[-1]))
+                observation[key] = pad_last(observation[key], int(ft.shape[-1]))
         out[TransitionKey.OBSERVATION] = observation
         action = out.get(TransitionKey.ACTION)
         if isinstance(action, torch.Tensor) and ACTION in self.features:
-            out[TransitionKey.ACTION] = _pad_last(action, int(self.features[ACTION].shape[-1]))
+            out[TransitionKey.ACTION] = pad_last(action, int(self.features[ACTION].shape[-1]))
         return out
 
 
@@ -383,9 +369,9 @@ class MultiSourceUnnormalizerStep(_MultiSourceStep):
 
 # ------------------------------------------------------------------------------ factories
 def mixture_sources(dataset_meta: Any) -> list[str] | None:
-    """The source names of a training mixture's metadata, None for one dataset."""
-    names = getattr(dataset_meta, "source_names", None)
-    return list(names) if names else None
+    """The source names of a training mixture's metadata, None for one dataset (the contract's
+    :func:`~lerobot_layerroute.batch_contract.meta_sources`)."""
+    return meta_sources(dataset_meta)
 
 
 def normalization_steps(

@@ -12,7 +12,7 @@ from .memory import (
 )
 from .pooling import masked_mean
 from .recorder import RoutingPass, RoutingRecorder
-from .reread import ActionMemory, ActionStateReread
+from .reread import ActionMemory, ActionStateReread, folded_queries
 from .router import LayerMixtureRouter, RoutePlan, forced_route_weights, mix_candidates
 
 __all__ = [
@@ -33,6 +33,7 @@ __all__ = [
     "attention_mask",
     "boundary_slot",
     "fixed_boundaries",
+    "folded_queries",
     "forced_route_weights",
     "masked_mean",
     "mix_candidates",

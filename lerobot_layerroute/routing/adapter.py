@@ -51,13 +51,15 @@ class CrossAttentionAdapter(nn.Module):
         """Keys and values of VLM contexts [..., T_v, D_v] in head layout [..., 2, H, T_v, d_h].
 
         One matrix product with ``[W_k; W_v]`` for any number of leading dimensions (a site
-        projects all its stacked candidates at once), for caching.
+        projects all its stacked candidates at once), for caching. The result is a view of
+        the product (memory layout [..., T_v, 2, H, d_h], no copy); :func:`~.router.mix_candidates`
+        and attention read it as it is.
         """
         weight = torch.cat([self.k_proj.weight, self.v_proj.weight], dim=0)
         projected = F.linear(context.to(weight.dtype), weight)  # [..., T_v, 2 D_a]
         *lead, t, _ = projected.shape
         heads = projected.view(*lead, t, 2, self.num_heads, self.head_dim)
-        return heads.movedim(-4, -2).contiguous()
+        return heads.movedim(-4, -2)
 
     def attend_residual(self, action: Tensor, kv_heads: Tensor, attn_mask: Tensor | None) -> Tensor:
         """A_pre = A_in + C from head-layout keys/values (:meth:`project_context_heads`).
@@ -69,7 +71,7 @@ class CrossAttentionAdapter(nn.Module):
         q = self._heads(F.linear(action.to(dtype), self.q_proj.weight))
         out = F.scaled_dot_product_attention(q, kv_heads[:, 0], kv_heads[:, 1], attn_mask=attn_mask)
         b, _, t, _ = out.shape
-        flat = out.transpose(1, 2).reshape(b * t, -1)
+        flat = out.transpose(1, 2).reshape(b * t, -1)  # a view: attention writes the query's layout
         if action.dtype == dtype:
             return torch.addmm(action.reshape(b * t, -1), flat, self.o_proj.weight.t()).view(action.shape)
         return action + F.linear(flat, self.o_proj.weight).view(b, t, -1).to(action.dtype)

@@ -251,8 +251,15 @@ def mix_candidates(alpha: Tensor, candidates: Sequence[Tensor] | Tensor) -> Tens
         b, k = candidates.shape[:2]
         if k == 1:
             return candidates[:, 0]
-        mixed = torch.bmm(alpha.to(candidates.dtype).view(b, 1, k), candidates.reshape(b, k, -1))
-        return mixed.view(b, *candidates.shape[2:])
+        # Trailing dimensions in memory order, so that flattening them is a view (a permuted
+        # layout such as the adapter's cached keys/values is mixed without a copy).
+        trailing = range(2, candidates.dim())
+        order = sorted(trailing, key=lambda i: -candidates.stride(i))
+        laid_out = candidates.permute(0, 1, *order)
+        mixed = torch.bmm(alpha.to(candidates.dtype).view(b, 1, k), laid_out.reshape(b, k, -1))
+        mixed = mixed.view(b, *laid_out.shape[2:])
+        inverse = [0] + [1 + order.index(i) for i in trailing]
+        return mixed.permute(*inverse)
     w = alpha.to(candidates[0].dtype)
     out = candidates[0] * w[:, 0, None, None]
     for n in range(1, len(candidates)):

@@ -45,7 +45,6 @@ TASK_KEYS = ("task", "prompt")
 FRAME_MAX_IMAGE_SIDE = 512
 FRAME_OVERHEAD_BYTES = 1 << 20
 FRAME_MARGIN = 2
-_CONTROL_KEY = "__ctrl__"
 
 
 class MalformedObservationError(ValueError):
@@ -356,10 +355,9 @@ class ServedPolicy:
     # -- description -----------------------------------------------------------------------
     @property
     def metadata(self) -> dict[str, Any]:
-        """Sent to every client on connection (see :mod:`.server`)."""
+        """What the checkpoint serves: its type, features, statistics groups and chunk (every
+        protocol's own greeting builds on it, e.g. :func:`.protocols.openpi.metadata`)."""
         return {
-            "server": "lerobot-layerroute",
-            "protocol": "openpi-msgpack-numpy",
             "policy_type": self.config.type,
             "checkpoint": str(self.checkpoint),
             "images": {k: list(v) for k, v in self.image_features.items()},
@@ -376,7 +374,6 @@ class ServedPolicy:
             },
             "chunk_size": self.chunk_size,
             "n_action_steps": self.n_action_steps,
-            "task_keys": list(TASK_KEYS),
         }
 
     def max_frame_bytes(self) -> int:
@@ -571,17 +568,7 @@ class ServedPolicy:
         return BatchResult(actions, normalized, (time.monotonic() - start) * 1000.0, model_ms)
 
     def infer(self, observation: Any) -> dict[str, Any]:
-        """The reply to one observation message (raises :class:`MalformedObservationError`)."""
+        """One observation's ``{"actions": (chunk_size, A), "infer_ms", "model_ms"}`` (raises
+        :class:`MalformedObservationError`); each protocol shapes its own reply from it."""
         result = self.infer_many([observation])
-        timing = {"infer_ms": result.infer_ms, "model_ms": result.model_ms}
-        return {"actions": result.actions[0], "server_timing": timing}
-
-    def control(self, message: Mapping[str, Any]) -> dict[str, Any]:
-        """``{"__ctrl__": "reset" | "episode_start" | "episode_end"}``: reset the policy, acknowledge."""
-        command = message.get(_CONTROL_KEY)
-        if not isinstance(command, str) or command not in ("reset", "episode_start", "episode_end"):
-            raise MalformedObservationError(
-                f"unknown {_CONTROL_KEY}={repr(command)[:80]}; use reset, episode_start or episode_end"
-            )
-        self.reset()
-        return {"__ack__": command}
+        return {"actions": result.actions[0], "infer_ms": result.infer_ms, "model_ms": result.model_ms}

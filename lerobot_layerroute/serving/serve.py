@@ -21,22 +21,17 @@ refused connection (StarVLA's, openpi's) connect once it is ready. Serves until 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
-import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-
-#: Examples one StarVLA request may carry unless ``--max-batch-size`` says otherwise.
-STARVLA_MAX_EXAMPLES = 16
 
 
 def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     from .inputs import RESIZE_MODES, STATE_ENCODINGS
     from .policy import DTYPES
     from .profiles import profile_names
-    from .protocols import protocol_names
+    from .protocols import protocol_names, protocol_summary
 
     parser = argparse.ArgumentParser(
         prog="lerobot-layerroute-serve",
@@ -65,11 +60,13 @@ def _parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         help="inferences run before the port is bound: nothing listens (connections are refused, "
         "/healthz too) until they are done (default: 2)",
     )
+    names = protocol_names()
     parser.add_argument(
         "--protocol",
-        choices=protocol_names(),
-        default="openpi",
-        help="wire protocol: openpi's WebsocketClientPolicy (default), StarVLA's policy server, vla-eval",
+        choices=names,
+        default=names[0],
+        help="wire protocol (default: %(default)s): "
+        + "; ".join(f"{name}: {protocol_summary(name)}" for name in names),
     )
     parser.add_argument(
         "--max-frame-bytes",
@@ -146,8 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .inputs import InputOptions, parse_camera_map
     from .policy import ServedPolicy
     from .profiles import make_profile, parse_profile_options
-    from .protocols import make_protocol
-    from .server import PolicyServer
+    from .protocols import ServeOptions, protocol_factory
 
     try:
         inputs = InputOptions(
@@ -170,57 +166,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
-    if args.protocol == "starvla" and profile is not None:
-        logging.getLogger(__name__).warning(
-            "--profile %s converts actions on the server; StarVLA's own evaluator clients convert the raw "
-            "actions again (Euler -> axis-angle, gripper): serve them without --profile",
-            args.profile,
-        )
-    if args.protocol == "vla-eval":
-        try:
-            from .protocols.vla_eval import serve_vla_eval
-        except ImportError as e:  # the [vla-eval] extra is missing
-            print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
-            return 2
-        return serve_vla_eval(policy, args)
-    try:
-        options = {}
-        if args.protocol == "starvla":
-            from .protocols.starvla import camera_order
-
-            options["max_examples"] = (
-                STARVLA_MAX_EXAMPLES if args.max_batch_size is None else args.max_batch_size
-            )
-            order = camera_order(inputs.camera_map)  # --camera-map 0=KEY,1=KEY: image list positions
-            if order is not None:
-                options["camera_keys"] = order
-        protocol = make_protocol(args.protocol, policy, **options)
-        max_frame_bytes = args.max_frame_bytes
-        if max_frame_bytes is None:  # one observation's budget per example a frame may carry
-            max_frame_bytes = policy.max_frame_bytes() * options.get("max_examples", 1)
-        server = PolicyServer(
-            policy,
-            host=args.host,
-            port=args.port,
-            max_frame_bytes=max_frame_bytes,
-            protocol=protocol,
-            warmup=args.warmup,
-        )
-    except ValueError as e:
+    options = ServeOptions(
+        host=args.host,
+        port=args.port,
+        warmup=args.warmup,
+        max_frame_bytes=args.max_frame_bytes,
+        max_batch_size=args.max_batch_size,
+    )
+    try:  # the protocol's own factory reads its options (issue 22: no protocol names here)
+        service = protocol_factory(args.protocol)(policy, options)
+    except (ImportError, ValueError) as e:  # a bad option, or an optional extra missing
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
-
-    def ready(srv: PolicyServer) -> None:
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, srv.stop)
-        print(f"[serve] {policy.config.type} from {policy.checkpoint} ({args.protocol} protocol)", flush=True)
-        print(f"[serve] frames up to {srv.max_frame_bytes} bytes", flush=True)
-        print(f"[serve] listening on ws://{srv.host}:{srv.port}", flush=True)
-
-    server.serve_forever(ready)
-    print(f"[serve] stopped after {server.requests} requests ({server.errors} errors)", flush=True)
-    return 0
+    return service.run()
 
 
 if __name__ == "__main__":

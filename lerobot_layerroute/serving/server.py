@@ -60,13 +60,14 @@ import asyncio
 import concurrent.futures
 import http
 import logging
+import signal
 import threading
 from collections.abc import Callable
 from typing import Any
 
 from .client import HEALTH_PATH
 from .policy import ServedPolicy
-from .protocols import Protocol
+from .protocols.base import Protocol
 from .protocols.openpi import OpenPIProtocol
 
 logger = logging.getLogger(__name__)
@@ -162,6 +163,26 @@ class PolicyServer:
 
     def serve_forever(self, on_ready: Callable[[PolicyServer], None] | None = None) -> None:
         asyncio.run(self.serve(on_ready))
+
+    def run(self) -> int:
+        """Serve until SIGINT / SIGTERM, announcing the bound port (``[serve] listening on ...``);
+        the exit status (``lerobot-layerroute-serve``)."""
+        policy = self.policy
+
+        def ready(srv: PolicyServer) -> None:
+            loop = asyncio.get_running_loop()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.add_signal_handler(sig, srv.stop)
+            print(
+                f"[serve] {policy.config.type} from {policy.checkpoint} ({self.protocol.name} protocol)",
+                flush=True,
+            )
+            print(f"[serve] frames up to {srv.max_frame_bytes} bytes", flush=True)
+            print(f"[serve] listening on ws://{srv.host}:{srv.port}", flush=True)
+
+        self.serve_forever(ready)
+        print(f"[serve] stopped after {self.requests} requests ({self.errors} errors)", flush=True)
+        return 0
 
     def stop(self) -> None:
         """Stop serving (thread-safe)."""

@@ -2,13 +2,19 @@
 
 Hooks run on every rank, in list order; collective work (metric reduction, checkpoints,
 evaluation) therefore happens on all ranks alike, and writing is left to the main process.
-A callback logs through ``trainer.log(metrics, images=..., step=...)`` (the trainer's
-:class:`~.runlog.RunLog`: the JSONL metrics file and, with ``--wandb.enable=true``,
-``--wandb.mode=offline`` too, Weights & Biases); no callback looks up another.
+The trainer alone dispatches hooks: a callback asks the trainer (``trainer.save_checkpoint()``,
+``trainer.report_validation(results)``), which calls every callback's hook; no callback looks up
+another or calls its hooks. A callback logs through ``trainer.log(metrics, images=..., step=...)``
+(the trainer's :class:`~.runlog.RunLog`: the JSONL metrics file and, with ``--wandb.enable=true``,
+``--wandb.mode=offline`` too, Weights & Biases). A callback with state of its own returns it from
+``state_dict()`` (tensors, numbers, strings, lists and dicts of them); the trainer saves the main
+process's with every checkpoint and hands it back to ``load_state_dict()`` on resume, under the
+callback's ``state_key``.
 
 * :class:`ProgressBar`: tqdm on the main process.
 * :class:`MetricsLogger`: rank-reduced training metrics every ``log_freq`` steps.
-* :class:`Checkpointing`: every ``save_freq`` steps, at the end, and when a run stops early.
+* :class:`Checkpointing`: every ``save_freq`` steps and at the end (a run that stops early is
+  saved by the trainer itself).
 * :class:`PeriodicEvaluation`: held-out loss every ``eval_steps`` (``--dataset.eval_split``)
   and environment rollouts every ``env_eval_freq`` steps when ``--env.type`` is set.
 * :class:`HubPush`: ``--policy.push_to_hub=true`` pushes the final policy, as ``lerobot-train``.
@@ -22,16 +28,29 @@ import resource
 import time
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 
-if TYPE_CHECKING:
-    from .trainer import Trainer
+#: What every hook receives: the :class:`~.trainer.Trainer` (not imported here: it imports this module).
+Trainer = Any
 
 
 class Callback:
     """Base class; override the hooks you need (every hook is called on every rank)."""
+
+    @property
+    def state_key(self) -> str:
+        """The name this callback's state is saved under (its class; :class:`CallbackList`
+        numbers repeats)."""
+        return type(self).__qualname__
+
+    def state_dict(self) -> dict[str, Any]:
+        """This callback's own state, saved with every checkpoint (empty: nothing saved)."""
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned (on resume, before ``on_fit_start``)."""
 
     def on_fit_start(self, trainer: Trainer) -> None:
         """Everything is built, prepared and (on resume) restored; no step has run yet."""
@@ -68,6 +87,25 @@ class CallbackList(Callback):
     def _call(self, hook: str, *args: Any) -> None:
         for cb in self.callbacks:
             getattr(cb, hook)(*args)
+
+    def _keyed(self) -> list[tuple[str, Callback]]:
+        seen: dict[str, int] = {}
+        keyed = []
+        for cb in self.callbacks:
+            key = cb.state_key
+            seen[key] = seen.get(key, 0) + 1
+            keyed.append((key if seen[key] == 1 else f"{key}#{seen[key]}", cb))
+        return keyed
+
+    def state_dict(self) -> dict[str, Any]:
+        """``{state_key: state}`` of every callback with a non-empty state."""
+        return {key: state for key, cb in self._keyed() if (state := cb.state_dict())}
+
+    def load_state_dict(self, states: Mapping[str, Any]) -> None:
+        """Hand every callback its saved state; a callback without one keeps its own."""
+        for key, cb in self._keyed():
+            if key in states:
+                cb.load_state_dict(states[key])
 
     def on_fit_start(self, trainer):
         self._call("on_fit_start", trainer)
@@ -239,7 +277,11 @@ class MetricsLogger(Callback):
 
 
 class Checkpointing(Callback):
-    """Saves every ``save_freq`` steps, after the last step, and before an early stop."""
+    """Asks the trainer for a checkpoint every ``save_freq`` steps and after the last step.
+
+    A run that stops early (``--trainer.steps_per_run``, ``trainer.should_stop``) is saved by
+    the trainer itself; ``on_fit_end`` saves a step that ran and is not saved yet.
+    """
 
     def __init__(self, save_freq: int, enable: bool = True) -> None:
         self.save_freq = save_freq
@@ -251,29 +293,18 @@ class Checkpointing(Callback):
             return
         from lerobot.common.train_utils import should_save_checkpoint
 
-        if should_save_checkpoint(trainer.step, self.save_freq, trainer.cfg.steps) or trainer.should_stop:
+        if should_save_checkpoint(trainer.step, self.save_freq, trainer.cfg.steps):
             self.save(trainer)
 
     def on_fit_end(self, trainer):
         if self.enable and self.last_saved_step != trainer.step and trainer.step > trainer.start_step:
             self.save(trainer)
 
+    def on_save(self, trainer, checkpoint_dir):
+        self.last_saved_step = trainer.step  # whoever asked for it
+
     def save(self, trainer: Trainer) -> Path:
-        path = trainer.checkpoints.save(
-            trainer.step,
-            trainer.accelerator,
-            trainer.policy,
-            train_config=trainer.cfg,
-            preprocessor=trainer.preprocessor,
-            postprocessor=trainer.postprocessor,
-            trainer_state=trainer.state_dict(),
-            before_commit=lambda tmp: trainer.callbacks.on_save_checkpoint(trainer, tmp),
-        )
-        self.last_saved_step = trainer.step
-        if trainer.is_main_process:
-            logging.info("Saved checkpoint %s", path)
-        trainer.callbacks.on_save(trainer, path)
-        return path
+        return trainer.save_checkpoint()
 
 
 class PeriodicEvaluation(Callback):
@@ -292,8 +323,7 @@ class PeriodicEvaluation(Callback):
         if cfg.env is not None and self.env_eval_freq > 0 and trainer.step % self.env_eval_freq == 0:
             results.update(self.rollouts(trainer))
         if results:
-            trainer.log({f"eval/{k}": v for k, v in results.items()}, step=trainer.step)
-            trainer.callbacks.on_validation_end(trainer, results)
+            trainer.report_validation(results)
 
     def heldout_loss(self, trainer: Trainer) -> float:
         """Mean policy loss over this rank's share of the held-out split, averaged over ranks."""

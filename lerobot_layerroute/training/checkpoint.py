@@ -9,6 +9,7 @@ Layout of one checkpoint::
                            Python/NumPy/torch/CUDA RNG, the loader position; under DeepSpeed the
                            engine checkpoint (ZeRO partitions of every rank)
       trainer_state.json   step, data position, world size, batch arithmetic, seeds
+      callback_states.pt   the callbacks' own state (``Callback.state_dict``; only where one has any)
       checkpoint.json      manifest (every file and its size), written last
     checkpoints/last -> 000020
 
@@ -41,6 +42,7 @@ from .errors import NonFiniteTrainingError, ResumeError
 
 MANIFEST = "checkpoint.json"
 TRAINER_STATE = "trainer_state.json"
+CALLBACK_STATES = "callback_states.pt"
 TMP_PREFIX = ".tmp-"
 
 
@@ -156,6 +158,16 @@ def read_trainer_state(ckpt: Path) -> dict[str, Any]:
     return json.loads((Path(ckpt) / TRAINER_STATE).read_text())
 
 
+def read_callback_states(ckpt: Path) -> dict[str, Any]:
+    """The callbacks' states saved with ``ckpt`` (``{state_key: state}``; empty when none was)."""
+    path = Path(ckpt) / CALLBACK_STATES
+    if not path.is_file():
+        return {}
+    import torch
+
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
 class CheckpointManager:
     """Writes, prunes and finds checkpoints under ``output_dir/checkpoints``."""
 
@@ -204,13 +216,15 @@ class CheckpointManager:
         preprocessor: Any = None,
         postprocessor: Any = None,
         trainer_state: dict[str, Any],
+        callback_states: dict[str, Any] | None = None,
         before_commit: Callable[[Path], None] | None = None,
     ) -> Path:
         """Write the checkpoint of ``step`` (collective: call on every rank).
 
         ``policy`` is the prepared (wrapped) model, ``train_config`` the run's
         ``TrainPipelineConfig`` (saved as ``train_config.json``), ``trainer_state`` what
-        ``trainer_state.json`` records; ``before_commit(tmp_dir)`` runs once every file is
+        ``trainer_state.json`` records, ``callback_states`` the callbacks' (main process; written
+        when not empty); ``before_commit(tmp_dir)`` runs once every file is
         written and before the checkpoint is renamed into place. Non-finite weights are never
         written (:class:`~.errors.NonFiniteTrainingError`; ``last`` keeps pointing at the previous one).
         """
@@ -229,6 +243,10 @@ class CheckpointManager:
         acc.save_state(str(tmp / TRAINING_STATE_DIR))
         if acc.is_main_process:
             _write_json_atomic(tmp / TRAINER_STATE, trainer_state)
+            if callback_states:
+                import torch
+
+                torch.save(callback_states, tmp / CALLBACK_STATES)
         acc.wait_for_everyone()
         if before_commit is not None:
             before_commit(tmp)

@@ -12,12 +12,15 @@ directly (one process) or under ``accelerate launch --config_file recipes/...``:
         [--trainer.recipe=recipes/accelerate/ddp_8gpu.yaml] [--dry-run]
 
 ``--dry-run`` prints the resolved configuration, strategy and pre-flight checks as JSON
-and exits (status 2 when a dataset that is on disk would not train: ``checks.dataset``
-``unmappable`` / ``invalid``); with a tool's ``memory_planner`` also the planned per-GPU peak, and a warning on
+and exits (status 3, ``DATASET_INVALID``, when a dataset that is on disk would not train:
+``checks.dataset`` ``unmappable`` / ``invalid``); with a tool's ``memory_planner`` also the planned per-GPU peak, and a warning on
 stderr when it does not fit the device (``--trainer.device_memory_gib`` or the GPU's). ``--resume=true --output_dir=RUN`` continues ``RUN/checkpoints/last``
 (``--config_path=<ckpt>/pretrained_model/train_config.json`` names a checkpoint).
-Set-up problems exit with status 2 and a one-line ``error:`` message before anything long runs;
-so does a run stopped for bad data (``TrainingAbortedError``: ``checkpoints/last`` stays intact).
+Every way a run can stop has its own exit status (:mod:`.exit_status`): set-up problems exit
+with a one-line ``error:`` message before anything long runs (2; 3 for a dataset that would not
+train, 4 for a refused resume), a run stopped for bad data with 5 (``TrainingAbortedError``:
+``checkpoints/last`` stays intact), Ctrl-C with 130; under ``accelerate launch`` every rank exits
+with the same status, and :mod:`.launch` makes it the launcher's.
 """
 
 # No ``from __future__ import annotations`` here: LeRobot's ``parser.wrap`` reads the
@@ -38,9 +41,10 @@ from .callbacks import Callback
 from .checkpoint import resolve_resume_checkpoint
 from .config import TrainConfig
 from .errors import TrainerSetupError, TrainingAbortedError, UnknownPolicyTypeError
+from .exit_status import ExitStatus, exit_with_on_sigterm
 
 DRY_RUN_FLAGS = ("--dry-run", "--dry_run")
-#: Pre-flight outcomes (``checks.dataset``) for which ``--dry-run`` exits with status 2.
+#: Pre-flight outcomes (``checks.dataset``) for which ``--dry-run`` exits with ``DATASET_INVALID``.
 DRY_RUN_REFUSED = ("unmappable:", "invalid:")
 _TRUE = {"1", "true", "yes", "on", ""}
 
@@ -139,8 +143,8 @@ def preflight(cfg: TrainConfig) -> dict[str, Any]:
         check_dataset_available(cfg)
         checks["dataset"] = "ok"
     except TrainerSetupError as e:
+        from .data import MixtureFeatureError
         from .errors import DatasetUnavailableError
-        from .mixture import MixtureFeatureError
 
         kind = (
             "unmappable"
@@ -156,7 +160,7 @@ def preflight(cfg: TrainConfig) -> dict[str, Any]:
 
 
 def _describe_mixture(cfg: TrainConfig) -> dict[str, Any]:
-    from .mixture import describe_mixture
+    from .data import describe_mixture
 
     return describe_mixture(cfg)
 
@@ -210,7 +214,7 @@ def main(
     extra_callbacks: Callable[[Any], Sequence[Callback]] | None = None,
     memory_planner: Callable[[Any, Any], dict[str, Any] | None] | None = None,
 ) -> int:
-    """Parse ``argv`` as ``config_class``, then fit; returns the exit status.
+    """Parse ``argv`` as ``config_class``, then fit; returns the exit status (:class:`~.exit_status.ExitStatus`).
 
     The trainer gets its default callbacks, then ``extra_callbacks(cfg)`` (callbacks built
     from the parsed config, e.g. from a subclass's own flags; not called for a dry run),
@@ -237,8 +241,8 @@ def main(
             problem = str(report["checks"].get("dataset", "ok"))
             if problem.startswith(DRY_RUN_REFUSED):
                 print(f"error: {problem}", file=sys.stderr, flush=True)
-                return 2
-            return 0
+                return ExitStatus.DATASET_INVALID
+            return ExitStatus.OK
         from .trainer import Trainer
 
         extra = list(extra_callbacks(cfg)) if extra_callbacks is not None else []
@@ -246,8 +250,13 @@ def main(
     except (TrainerSetupError, TrainingAbortedError, FileExistsError) as e:
         logging.getLogger(__name__).debug("set-up error or aborted run", exc_info=True)
         print(f"error: {e}", file=sys.stderr, flush=True)
-        return 2
-    return 0
+        status = getattr(e, "exit_status", ExitStatus.SETUP_ERROR)
+        exit_with_on_sigterm(status)
+        return status
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr, flush=True)
+        return ExitStatus.INTERRUPTED
+    return ExitStatus.OK
 
 
 if __name__ == "__main__":

@@ -48,6 +48,13 @@ class TrainerConfig:
     #: ``torch.use_deterministic_algorithms(True)`` and deterministic cuDNN.
     deterministic: bool = False
     ddp_find_unused_parameters: bool = True
+    #: DDP's ``gradient_as_bucket_view``: gradients are views into the all-reduce buckets (one
+    #: copy of the gradients less; issue 23). The update is the same.
+    ddp_gradient_as_bucket_view: bool = False
+    #: How AdamW runs (``training.optim``): ``foreach`` (grouped kernels), ``fused`` (one kernel;
+    #: the device must have a fused AdamW) or ``for_loop`` (one parameter at a time, the least
+    #: temporary memory; issue 23). The update is the same.
+    adamw_implementation: str = "foreach"
     #: JSONL metrics file, relative to ``output_dir``.
     metrics_file: str = "metrics.jsonl"
     progress_bar: bool = True
@@ -58,7 +65,8 @@ class TrainerConfig:
     device_memory_gib: float | None = None
     #: A step whose batch (after the preprocessor), loss or gradient norm is not finite is
     #: skipped on every rank (no update; see ``training.nonfinite``); after this many skipped
-    #: steps in a row the run stops with an error (exit status 2), ``checkpoints/last`` intact.
+    #: steps in a row the run stops with an error (exit status 5, ``NON_FINITE``), ``checkpoints/last``
+    #: intact.
     max_consecutive_skips: int = 10
 
     def validate(self) -> None:
@@ -86,6 +94,13 @@ class TrainerConfig:
             raise TrainerSetupError(
                 f"trainer.device_memory_gib must be a positive number of GiB (or unset), got {self.device_memory_gib}."
             )
+        from .optim import ADAMW_IMPLEMENTATIONS
+
+        if self.adamw_implementation not in ADAMW_IMPLEMENTATIONS:
+            raise TrainerSetupError(
+                f"trainer.adamw_implementation={self.adamw_implementation!r} is not one of "
+                f"{', '.join(ADAMW_IMPLEMENTATIONS)}."
+            )
         if self.max_consecutive_skips < 1:
             raise TrainerSetupError(
                 f"trainer.max_consecutive_skips must be >= 1 (skipped steps in a row before the run stops), "
@@ -98,13 +113,13 @@ class TrainDatasetConfig(DatasetConfig):
     """LeRobot's ``--dataset.*`` group plus ``--dataset.mixture``.
 
     Either ``--dataset.repo_id`` (one dataset, exactly as ``lerobot-train``) or
-    ``--dataset.mixture=FILE`` (a multi-source mixture, :mod:`.mixture`); with a mixture,
+    ``--dataset.mixture=FILE`` (a multi-source mixture, :mod:`.data`); with a mixture,
     ``--dataset.root`` is the base directory of its sources.
     """
 
     repo_id: str | None = None
     #: A mixture file (YAML: ``stats_merge`` and sources with repo_id / root / name / weight /
-    #: cameras / rename_map / episodes / task_from / stats_group; :mod:`.mixture`).
+    #: cameras / rename_map / episodes / task_from / stats_group; :mod:`.data.spec`).
     mixture: str | None = None
 
     def validate(self) -> None:

@@ -12,7 +12,8 @@ whole optimisation step on every rank:
   the decision cannot wait: a rank that saw a bad micro-batch or loss makes the last loss NaN
   before that backward, and DeepSpeed's own overflow check (a global gradient norm that
   every rank shares; ``bf16.check_grad_overflow``) skips the update, clears the gradients
-  and leaves its schedule alone on every rank; the trainer then checks that it did.
+  and leaves its schedule alone on every rank; the engine then checks that it did
+  (:mod:`.engines.deepspeed`).
 
 Whatever the strategy, a skipped step consumes its micro-batches and runs its forward and
 backward passes as any step does (a bad micro-batch's non-finite values are replaced by zeros
@@ -24,7 +25,7 @@ Each skipped step is a warning and a record of :meth:`Trainer.log` (``skipped_st
 ``skipped_in_a_row``, ``skip_reasons``, ``bad_keys``, ``bad_samples``: the frame ``index``
 and, from a mixture dataset, ``source_index`` mapped to the dataset's ``source_names``).
 After ``--trainer.max_consecutive_skips`` skipped steps in a row the run stops with
-:class:`~.errors.NonFiniteTrainingError` (exit status 2); checkpoints are only ever written
+:class:`~.errors.NonFiniteTrainingError` (exit status 5, :mod:`.exit_status`); checkpoints are only ever written
 from weights no skipped step touched, and never from non-finite weights
 (:meth:`CheckpointManager.save <.checkpoint.CheckpointManager.save>` refuses those), so
 ``checkpoints/last`` keeps the last good state.
@@ -38,6 +39,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import torch
+
+from ..batch_contract import SOURCE_INDEX
 
 #: Reasons a step is skipped, in the order of the flags the ranks all-reduce.
 REASONS = (
@@ -95,7 +98,7 @@ def describe_samples(
 ) -> list[dict[str, Any]]:
     """The frames to blame: ``index`` (frame index within its source) and, for a mixture,
     ``source_index`` and its name from ``source_names``; ``row`` where the batch has no index."""
-    index, source = raw.get("index"), raw.get("source_index")
+    index, source = raw.get("index"), raw.get(SOURCE_INDEX)
     out = []
     for row, keys in sorted(rows.items()):
         record: dict[str, Any] = {}

@@ -19,6 +19,16 @@ from lerobot.optim import LRSchedulerConfig, OptimizerConfig
 
 from .errors import TrainerSetupError
 
+#: ``torch.optim.AdamW``'s keyword arguments of each ``--trainer.adamw_implementation``
+#: (issue 23): ``foreach`` (PyTorch's default on a GPU) keeps temporaries of a parameter
+#: group's size during the step, ``fused`` (one kernel per group, on CUDA and the CPU) none,
+#: ``for_loop`` one parameter's at a time. The update is the same.
+ADAMW_IMPLEMENTATIONS: dict[str, dict[str, bool]] = {
+    "foreach": {"foreach": True},
+    "fused": {"fused": True},
+    "for_loop": {"foreach": False},
+}
+
 
 def policy_param_groups(policy: torch.nn.Module) -> list[dict[str, Any]]:
     """The policy's parameter groups, each named, every trainable parameter in exactly one."""
@@ -54,8 +64,40 @@ def policy_param_groups(policy: torch.nn.Module) -> list[dict[str, Any]]:
     return [g for g in groups if g["params"]]
 
 
-def build_optimizer(policy: torch.nn.Module, optimizer_cfg: OptimizerConfig) -> torch.optim.Optimizer:
+def adamw_kwargs(implementation: str) -> dict[str, bool]:
+    """The ``torch.optim.AdamW`` keyword arguments of ``implementation`` (:data:`ADAMW_IMPLEMENTATIONS`)."""
+    if implementation not in ADAMW_IMPLEMENTATIONS:
+        raise TrainerSetupError(
+            f"--trainer.adamw_implementation={implementation!r} is not one of "
+            f"{', '.join(ADAMW_IMPLEMENTATIONS)}."
+        )
+    return dict(ADAMW_IMPLEMENTATIONS[implementation])
+
+
+def _without_implementation(options: dict[str, Any]) -> dict[str, Any]:
+    # torch >= 2.9 records Adam's ``decoupled_weight_decay`` in AdamW's defaults; AdamW sets it itself.
+    return {k: v for k, v in options.items() if k not in ("foreach", "fused", "decoupled_weight_decay")}
+
+
+def build_optimizer(
+    policy: torch.nn.Module, optimizer_cfg: OptimizerConfig, adamw_implementation: str | None = None
+) -> torch.optim.Optimizer:
+    """The optimizer of ``optimizer_cfg`` over the policy's groups; an AdamW in
+    ``adamw_implementation`` (None: PyTorch's choice for the device)."""
     optimizer = optimizer_cfg.build(policy_param_groups(policy))
+    if adamw_implementation is not None and type(optimizer) is torch.optim.AdamW:
+        chosen = adamw_kwargs(adamw_implementation)  # rebuilt: AdamW checks its implementation when built
+        try:
+            optimizer = torch.optim.AdamW(
+                [_without_implementation(g) for g in optimizer.param_groups],
+                **_without_implementation(optimizer.defaults),
+                **chosen,
+            )
+        except RuntimeError as e:  # e.g. fused=True on a device without a fused AdamW
+            raise TrainerSetupError(
+                f"--trainer.adamw_implementation={adamw_implementation} is not available here: {e} "
+                "Use --trainer.adamw_implementation=foreach or for_loop."
+            ) from e
     if isinstance(optimizer, dict):
         raise TrainerSetupError(
             f"optimizer type {optimizer_cfg.type!r} builds several optimizers; use a single-optimizer config."

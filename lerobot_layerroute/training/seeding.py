@@ -6,18 +6,23 @@ the same weights while the stochastic streams (flow-matching noise and timesteps
 differ per rank. Data randomness never comes from the global streams: the sampler's order
 is a function of ``(seed, epoch)`` only (:mod:`.data`), every sample's augmentation draws
 come from ``(seed, epoch, index)``, and each data-loader worker starts from a generator
-specific to ``(seed, rank, epoch, worker)``.
+specific to ``(seed, rank, epoch, worker)``. :func:`get_rng_state` / :func:`set_rng_state`
+save and restore every global stream (LeRobot's ``random_utils`` helpers).
 """
 
 from __future__ import annotations
 
 import random
 from dataclasses import dataclass
+from typing import Any
 
+import lerobot.utils.random_utils as lerobot_random
 import numpy as np
 import torch
 
 _MASK64 = (1 << 63) - 1
+#: Key of every CUDA device's generator state in :func:`get_rng_state` (beside LeRobot's keys).
+_CUDA_ALL = "torch_cuda_random_state_all"
 
 
 def derive_seed(*parts: int) -> int:
@@ -76,17 +81,18 @@ def sample_seed(seed: int, epoch: int, index: int) -> int:
     return derive_seed(seed, epoch, index, 0xDA7A)
 
 
-def capture_rng_state() -> dict:
-    """Python, NumPy, torch and CUDA generator states (to restore a stream exactly)."""
-    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
+def get_rng_state() -> dict[str, Any]:
+    """Python, NumPy, torch and CUDA generator states, to restore a stream exactly with
+    :func:`set_rng_state`: LeRobot's ``random_utils.get_rng_state`` plus every CUDA device's
+    state where there are several (LeRobot's keeps the current device's)."""
+    state = lerobot_random.get_rng_state()
+    if torch.cuda.is_available() and torch.cuda.device_count() > 1:
+        state[_CUDA_ALL] = torch.cuda.get_rng_state_all()
     return state
 
 
-def restore_rng_state(state: dict) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`get_rng_state` returned (LeRobot's ``random_utils.set_rng_state``)."""
+    lerobot_random.set_rng_state(state)
+    if _CUDA_ALL in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state[_CUDA_ALL])

@@ -1,28 +1,21 @@
-"""From a recipe to a running Accelerate set-up: single process, DDP, DeepSpeed ZeRO, FSDP.
+"""From a recipe to a plan: single process, DDP, DeepSpeed ZeRO, FSDP.
 
 A *recipe* is an Accelerate config YAML (``accelerate launch --config_file RECIPE``),
 optionally pointing at a DeepSpeed JSON. :func:`resolve_plan` reads it together with the
 run's flags and fixes every number before anything is built: world size, micro-batch,
 gradient accumulation, global batch, mixed precision, clipping, and the DeepSpeed config
 with every ``"auto"`` filled in. Disagreements (say, a DeepSpeed ``train_batch_size`` that
-is not ``micro x accumulation x world``) are :class:`RecipeError`\\ s. :func:`build_accelerator`
-turns the plan into an :class:`accelerate.Accelerator`; :func:`check_world` asserts the
-launched world matches it.
-
-DeepSpeed on a CPU-only host: Accelerate's DeepSpeed branch lets DeepSpeed create the process
-group but, with no device backend known for CPU, leaves ``state.backend`` unset and then
-reports ``num_processes=1`` on every rank (each rank believes it is the main process).
-Passing ``InitProcessGroupKwargs(backend="gloo")`` makes it initialise with gloo and report
-the real world size, so ZeRO runs through Accelerate on CPU ranks as well.
+is not ``micro x accumulation x world``) are :class:`RecipeError`\\ s. The engine the plan
+names (:mod:`.engines`: one class per engine) builds the :class:`accelerate.Accelerator` and
+checks the launched world against the plan.
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import json
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,8 +25,6 @@ import torch
 from .errors import RecipeError
 
 if TYPE_CHECKING:
-    from accelerate import Accelerator
-
     from .config import TrainConfig
 
 _DISTRIBUTED_TYPES = {
@@ -351,123 +342,3 @@ def resolve_plan(cfg: TrainConfig, env: Mapping[str, str] | None = None) -> Stra
         deepspeed_config=ds,
         fsdp_config=recipe.fsdp_config,
     )
-
-
-@contextlib.contextmanager
-def _env_without(*names: str) -> Iterator[None]:
-    saved = {n: os.environ.pop(n) for n in names if n in os.environ}
-    try:
-        yield
-    finally:
-        os.environ.update(saved)
-
-
-def _fsdp_plugin(config: Mapping[str, Any]):
-    from dataclasses import fields
-
-    from accelerate.utils import FullyShardedDataParallelPlugin
-
-    names = {f.name for f in fields(FullyShardedDataParallelPlugin)}
-    kwargs = {}
-    for key, value in config.items():
-        name = key.removeprefix("fsdp_")
-        if name in names:
-            kwargs[name] = value
-    return FullyShardedDataParallelPlugin(**kwargs)
-
-
-def build_accelerator(plan: StrategyPlan, cfg: TrainConfig) -> Accelerator:
-    """An :class:`accelerate.Accelerator` that realises ``plan``."""
-    from accelerate import Accelerator
-    from accelerate.utils import DeepSpeedPlugin, DistributedDataParallelKwargs, InitProcessGroupKwargs
-
-    handlers: list[Any] = [
-        DistributedDataParallelKwargs(find_unused_parameters=cfg.trainer.ddp_find_unused_parameters)
-    ]
-    kwargs: dict[str, Any] = {}
-    cpu = plan.cpu
-    if plan.strategy == "deepspeed":
-        if plan.cpu:
-            # See the module docstring: without an explicit backend Accelerate reports one process.
-            handlers.append(InitProcessGroupKwargs(backend="gloo"))
-            os.environ.pop("ACCELERATE_USE_CPU", None)  # it would make Accelerate drop DeepSpeed
-            cpu = False
-        # The plan already merged the recipe's fields into one dict; the launcher's record of
-        # which fields came from the YAML would only trip accelerate's "config file + fields" check.
-        with _env_without("ACCELERATE_CONFIG_DS_FIELDS"):
-            kwargs["deepspeed_plugin"] = DeepSpeedPlugin(hf_ds_config=copy.deepcopy(plan.deepspeed_config))
-    elif plan.strategy == "fsdp":
-        kwargs["fsdp_plugin"] = _fsdp_plugin(plan.fsdp_config or {})
-    return Accelerator(
-        mixed_precision=plan.mixed_precision,
-        gradient_accumulation_steps=plan.gradient_accumulation_steps,
-        step_scheduler_with_optimizer=False,
-        kwargs_handlers=handlers,
-        cpu=cpu,
-        **kwargs,
-    )
-
-
-def check_world(plan: StrategyPlan, accelerator: Accelerator) -> None:
-    """Assert that the launched world is the one the plan was resolved for."""
-    import torch.distributed as dist
-
-    actual = accelerator.num_processes
-    group = dist.get_world_size() if dist.is_available() and dist.is_initialized() else 1
-    if group != actual:
-        raise RecipeError(
-            f"Accelerate reports {actual} process(es) but the process group has {group}: the strategy "
-            f"({plan.strategy}) was not set up for this launcher."
-        )
-    if actual != plan.world_size:
-        raise RecipeError(
-            f"The recipe ({plan.recipe}) expects {plan.world_size} process(es) but {actual} were launched. "
-            f"Launch with `accelerate launch --config_file {plan.recipe} ...` (note: `accelerate launch --cpu` "
-            "always starts a single process)."
-        )
-    expected = {
-        "single": ("NO",),
-        "ddp": ("MULTI_GPU", "MULTI_CPU", "MULTI_XPU", "MULTI_NPU", "MULTI_MLU", "MULTI_HPU"),
-    }
-    dtype = str(accelerator.distributed_type).split(".")[-1]
-    allowed = expected.get(plan.strategy, (plan.strategy.upper(),))
-    if dtype not in allowed:
-        raise RecipeError(f"Planned strategy {plan.strategy} but Accelerate set up {dtype}.")
-
-
-def broadcast_module_(module: torch.nn.Module) -> None:
-    """Copy rank 0's parameters and buffers to every rank (identical start, whatever the seeds)."""
-    import torch.distributed as dist
-
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return
-    with torch.no_grad():
-        for tensor in [*module.parameters(), *module.buffers()]:
-            dist.broadcast(tensor.data, src=0)
-
-
-def describe_engine(accelerator: Accelerator, model: Any, optimizer: Any) -> dict[str, Any]:
-    """Facts about the running strategy (for the log and the runtime record)."""
-    import torch.distributed as dist
-
-    info: dict[str, Any] = {
-        "distributed_type": str(accelerator.distributed_type).split(".")[-1],
-        "num_processes": accelerator.num_processes,
-        "process_group_world_size": dist.get_world_size() if dist.is_initialized() else 1,
-        "backend": dist.get_backend() if dist.is_initialized() else None,
-        "mixed_precision": accelerator.mixed_precision,
-        "model_numel": sum(p.numel() for p in accelerator.unwrap_model(model).parameters()),
-    }
-    engine = getattr(accelerator, "deepspeed_engine_wrapped", None)
-    if engine is not None:
-        engine = engine.engine
-        zero = engine.optimizer
-        info["zero_stage"] = int(engine.zero_optimization_stage())
-        info["zero_optimizer"] = type(zero).__name__
-        partitions = getattr(zero, "single_partition_of_fp32_groups", None)
-        if partitions is not None:
-            info["optimizer_partition_numel"] = int(sum(p.numel() for p in partitions))
-        info["deepspeed_bf16"] = bool(engine.bfloat16_enabled())
-    else:
-        info["optimizer"] = type(getattr(optimizer, "optimizer", optimizer)).__name__
-    return info

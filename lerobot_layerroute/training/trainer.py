@@ -12,6 +12,13 @@ optimizer, checkpoints, callbacks) and runs::
             a non-finite batch, loss or gradient norm on any rank skips the step everywhere
             (:mod:`.nonfinite`), and too many skips in a row stop the run
 
+The engine (:mod:`.engines`: one class per engine, DDP / DeepSpeed / FSDP) owns backward,
+clipping, the optimizer step and the skipped step; the loop has no engine branches. The
+trainer alone dispatches the callbacks' hooks, and it owns the checkpoint: the callbacks ask
+for one (:meth:`Trainer.save_checkpoint`), a run that stops early (``--trainer.steps_per_run``,
+``should_stop``) saves whatever the callbacks are, and each callback's ``state_dict()`` is
+saved with the checkpoint and handed back to ``load_state_dict()`` on resume.
+
 A policy takes part through LeRobot's policy interface only:
 
 * ``forward(batch) -> (loss, outputs)``: the loss and a dict of logged values;
@@ -34,17 +41,19 @@ from typing import Any
 
 import torch
 
-from . import strategy as strategy_lib
 from .callbacks import Callback, CallbackList, default_callbacks
-from .checkpoint import CheckpointManager, read_trainer_state, resolve_resume_checkpoint
+from .checkpoint import CheckpointManager, read_callback_states, read_trainer_state, resolve_resume_checkpoint
 from .config import TrainConfig
 from .data import build_loader, build_sampler, check_dataset_available, data_seed, make_datasets
-from .errors import NonFiniteTrainingError, ResumeError, TrainerSetupError
+from .engines import Engine, broadcast_module_, build_engine
+from .errors import DatasetUnavailableError, NonFiniteTrainingError, ResumeError, TrainerSetupError
+from .exit_status import ExitStatus, exit_with_on_sigterm
 from .nonfinite import REASONS, StepHealth, agree, format_sample
 from .optim import build_optimizer, build_scheduler, group_learning_rates
 from .runlog import RunLog
 from .runtime import write_runtime_record
 from .seeding import SeedRecord, seed_everything
+from .strategy import StrategyPlan, resolve_plan
 
 logger = logging.getLogger(__name__)
 
@@ -82,14 +91,16 @@ class Trainer:
         self.cfg = cfg
         defaults = default_callbacks(cfg) if use_default_callbacks else []
         self.callbacks = CallbackList([*defaults, *callbacks])
-        self.checkpoints = CheckpointManager(
-            Path(cfg.output_dir), cfg.steps, cfg.trainer.keep_last_checkpoints
-        )
+        #: Built in :meth:`setup`, once every rank agrees on ``output_dir``.
+        self.checkpoints: CheckpointManager | None = None
+        #: The step of the last checkpoint this launch wrote (None: none yet).
+        self.last_saved_step: int | None = None
         self.step = 0
         self.start_step = 0
         self.should_stop = False
         self.accelerator = None
-        self.plan: strategy_lib.StrategyPlan | None = None
+        self.engine: Engine | None = None
+        self.plan: StrategyPlan | None = None
         self.seeds: SeedRecord | None = None
         self.dataset = None
         self.eval_dataset = None
@@ -170,18 +181,22 @@ class Trainer:
             failed = False
         except BaseException as e:
             self.callbacks.on_exception(self, e)
+            if hasattr(e, "exit_status"):  # a documented stop: keep its status if the launcher ends us
+                exit_with_on_sigterm(e.exit_status)
+            # Errors every rank raises at the same point (the ranks agreed first) may meet once more.
+            failed = not getattr(e, "collective", False)
             raise
         finally:
             self.teardown(synchronize=not failed)
-        return FitResult(
-            self.step, self.step < self.cfg.steps, Path(self.cfg.output_dir), self.checkpoints.last
-        )
+        last = self.checkpoints.last if self.checkpoints is not None else None
+        return FitResult(self.step, self.step < self.cfg.steps, Path(self.cfg.output_dir), last)
 
     def setup(self) -> None:
         cfg = self.cfg
-        self.plan = strategy_lib.resolve_plan(cfg)
-        self.accelerator = acc = strategy_lib.build_accelerator(self.plan, cfg)
-        strategy_lib.check_world(self.plan, acc)
+        self.plan = resolve_plan(cfg)
+        self.engine = build_engine(self.plan, cfg.trainer)
+        self.accelerator = acc = self.engine.accelerator
+        self.engine.check_world()
         if not acc.is_main_process:
             logging.getLogger().setLevel(logging.WARNING)
         if acc.num_processes > 1:
@@ -190,12 +205,12 @@ class Trainer:
 
             shared = broadcast_object_list([str(cfg.output_dir)], from_process=0)
             cfg.output_dir = Path(shared[0])
-            self.checkpoints = CheckpointManager(
-                Path(cfg.output_dir), cfg.steps, cfg.trainer.keep_last_checkpoints
-            )
+        self.checkpoints = CheckpointManager(
+            Path(cfg.output_dir), cfg.steps, cfg.trainer.keep_last_checkpoints
+        )
 
         # Pre-flight, before anything expensive is built.
-        check_dataset_available(cfg)
+        _check_dataset(cfg)
         resume_state = self._check_resume() if cfg.resume else None
         if acc.is_main_process:
             self.checkpoints.remove_stale()
@@ -218,9 +233,9 @@ class Trainer:
         self.loader = build_loader(cfg, self.dataset, sampler, acc.process_index, acc.device)
 
         policy = self._build_policy()
-        strategy_lib.broadcast_module_(policy)  # identical start on every rank
+        broadcast_module_(policy)  # identical start on every rank
         self.preprocessor, self.postprocessor = self._build_processors(policy)
-        optimizer = build_optimizer(policy, cfg.optimizer)
+        optimizer = build_optimizer(policy, cfg.optimizer, cfg.trainer.adamw_implementation)
         scheduler = build_scheduler(optimizer, cfg.scheduler, cfg.steps)
 
         acc.wait_for_everyone()
@@ -236,7 +251,7 @@ class Trainer:
         if resume_state is not None:
             self._restore(resume_state)
         self.start_step = self.step
-        self.engine_info = strategy_lib.describe_engine(acc, self.policy, self.optimizer)
+        self.engine_info = self.engine.describe(self.policy, self.optimizer)
         self._write_runtime_record()
         if acc.is_main_process:
             self._open_run_log()
@@ -287,6 +302,9 @@ class Trainer:
             raise ResumeError(
                 f"{ckpt} is at step {state['step']}, already >= --steps={cfg.steps}; nothing to do."
             )
+        from .data import check_resume_data  # the data state too, before anything is built
+
+        check_resume_data(cfg, state.get("data"))
         state["path"] = ckpt
         return state
 
@@ -302,20 +320,24 @@ class Trainer:
 
         A mixture's are always built from the policy config and the mixture's metadata
         (``dataset_meta``: every source's statistics); the policy's processor factory must
-        then return a normaliser that keeps them per source (a step with ``source_names``).
+        then state that it normalises per source: a step that is a
+        :class:`~lerobot_layerroute.batch_contract.PerSourceNormalizer`.
         """
         from lerobot.policies import make_pre_post_processors
 
+        from ..batch_contract import meta_sources, per_source_normalizers
+
         cfg = self.cfg
-        if getattr(self.dataset, "source_names", None) is not None:
+        if meta_sources(self.dataset.meta) is not None:
             pre, post = make_pre_post_processors(
                 policy_cfg=cfg.policy, dataset_stats=self.dataset.meta.stats, dataset_meta=self.dataset.meta
             )
-            if not any(getattr(step, "source_names", None) for step in pre.steps):
+            if not per_source_normalizers(pre.steps):
                 raise TrainerSetupError(
                     f"--dataset.mixture: the processors of policy type {cfg.policy.type} keep one set of "
-                    "statistics; a mixture needs a per-source normaliser (a processor step with "
-                    "`source_names`, built from `dataset_meta.source_stats`)."
+                    "statistics; a mixture needs a per-source normaliser (a processor step subclassing "
+                    "lerobot_layerroute.batch_contract.PerSourceNormalizer, built from "
+                    "`dataset_meta.source_stats`)."
                 )
             return pre, post
         pretrained = cfg.policy.pretrained_path
@@ -357,6 +379,7 @@ class Trainer:
         self.step = int(state["step"])
         self.skipped_steps = int(state.get("skipped_steps", 0))
         self.consecutive_skips = int(state.get("consecutive_skips", 0))
+        self.callbacks.load_state_dict(read_callback_states(ckpt))
         self.resumed_from = ckpt
         if self.is_main_process:
             logger.info(
@@ -395,22 +418,51 @@ class Trainer:
             metrics = self.training_step(batches)
             self.step += 1
             if per_run and self.step - self.start_step >= per_run and self.step < cfg.steps:
-                self.should_stop = True  # Checkpointing saves before the loop ends
+                self.should_stop = True
             self.callbacks.on_train_batch_end(self, metrics)
+        if self.should_stop and cfg.save_checkpoint and self.last_saved_step != self.step:
+            self.save_checkpoint()  # a stopped run resumes from here, whatever the callbacks
+
+    def save_checkpoint(self) -> Path:
+        """Write the checkpoint of the current step (collective: every rank calls it).
+
+        The one way a checkpoint is written: the trainer dispatches ``on_save_checkpoint`` (files
+        written, not committed) and ``on_save`` (committed), and saves every callback's
+        ``state_dict()`` with it (``callback_states``, restored on resume).
+        """
+        path = self.checkpoints.save(
+            self.step,
+            self.accelerator,
+            self.policy,
+            train_config=self.cfg,
+            preprocessor=self.preprocessor,
+            postprocessor=self.postprocessor,
+            trainer_state=self.state_dict(),
+            callback_states=self.callbacks.state_dict(),
+            before_commit=lambda tmp: self.callbacks.on_save_checkpoint(self, tmp),
+        )
+        self.last_saved_step = self.step
+        if self.is_main_process:
+            logger.info("Saved checkpoint %s", path)
+        self.callbacks.on_save(self, path)
+        return path
+
+    def report_validation(self, results: Mapping[str, Any]) -> None:
+        """Log evaluation ``results`` (as ``eval/<name>``) and dispatch ``on_validation_end``."""
+        self.log({f"eval/{k}": v for k, v in results.items()}, step=self.step)
+        self.callbacks.on_validation_end(self, dict(results))
 
     def preprocess(self, batch: dict[str, Any]) -> dict[str, Any]:
-        """uint8 camera frames to [0, 1] floats (as ``lerobot-train``), then the policy's preprocessor."""
+        """uint8 camera frames to [0, 1] floats (as ``lerobot-train``), then the policy's preprocessor;
+        the batch contract's passthrough keys (a mixture's ``source_index``, ``action_dim_mask``,
+        which LeRobot's converters do not carry) are re-attached after it."""
+        from ..batch_contract import attach_passthrough
+
         batch = dict(batch)
         for key in self.dataset.meta.camera_keys:
             if key in batch and isinstance(batch[key], torch.Tensor) and batch[key].dtype == torch.uint8:
                 batch[key] = batch[key].to(dtype=torch.float32) / 255.0
-        out = self.preprocessor(batch)
-        # Keys LeRobot's converters do not carry (a mixture's source_index, action_dim_mask).
-        for key in getattr(self.dataset, "passthrough_keys", ()):
-            if key in batch and key not in out:
-                value = batch[key]
-                out[key] = value.to(self.accelerator.device) if isinstance(value, torch.Tensor) else value
-        return out
+        return attach_passthrough(self.preprocessor(batch), batch, self.accelerator.device)
 
     def training_step(self, batches: Iterator[dict[str, Any]]) -> dict[str, Any]:
         """One optimization step over ``gradient_accumulation_steps`` micro-batches.
@@ -421,7 +473,7 @@ class Trainer:
         ``--trainer.max_consecutive_skips`` skipped steps in a row raise
         :class:`~.errors.NonFiniteTrainingError`.
         """
-        acc, policy, optimizer = self.accelerator, self.policy, self.optimizer
+        acc, engine, policy, optimizer = self.accelerator, self.engine, self.policy, self.optimizer
         policy.train()
         start = time.perf_counter()
         data_s = 0.0
@@ -430,9 +482,8 @@ class Trainer:
         grad_norm = None
         skipped_on: list[int] = [0] * len(REASONS)
         health = StepHealth()
-        deepspeed = self.plan.strategy == "deepspeed"
         source_names = getattr(self.dataset, "source_names", None)
-        # The rates this update uses (DeepSpeed steps the schedule inside backward()).
+        # The rates this update uses (read first: an engine may step the schedule inside backward()).
         lrs = group_learning_rates(optimizer.param_groups)
         for micro in range(self.plan.gradient_accumulation_steps):
             t = time.perf_counter()
@@ -444,20 +495,14 @@ class Trainer:
                 with acc.autocast():
                     loss, outputs = policy.forward(batch)
                 losses.append(loss.detach())
-                if deepspeed and acc.sync_gradients and (health.data_bad or health.loss_bad(losses)):
-                    # DeepSpeed steps inside this backward(): a NaN loss makes its overflow check
-                    # (a global gradient norm) skip the update on every rank.
-                    loss = loss * float("nan")
-                acc.backward(loss)
+                engine.backward(loss, will_skip=lambda: health.data_bad or health.loss_bad(losses))
                 if acc.sync_gradients:
-                    grad_norm = self._clip_gradients()
+                    grad_norm = engine.clip_gradients(policy.parameters())
                     skipped_on = self._agree_on_skip(health, losses, grad_norm)
                     if any(skipped_on):
-                        self._skip_update()
+                        engine.skip_step()
                     else:
-                        optimizer.step()
-                        if self.scheduler is not None:
-                            self.scheduler.step()
+                        engine.step(optimizer, self.scheduler)
                     optimizer.zero_grad(set_to_none=True)
         skipped = any(skipped_on)
         if skipped:
@@ -482,26 +527,11 @@ class Trainer:
         self, health: StepHealth, losses: Sequence[torch.Tensor], grad_norm: float | None
     ) -> list[int]:
         """On how many ranks each reason in :data:`~.nonfinite.REASONS` holds (all ranks agree)."""
-        applied = True
-        wrapped = getattr(self.accelerator, "deepspeed_engine_wrapped", None)
-        if wrapped is not None:
-            applied = bool(wrapped.engine.was_step_applied())
+        applied = self.engine.applied()
         local = [health.data_bad, health.loss_bad(losses), health.grad_bad(grad_norm), not applied]
         counts = agree(self.accelerator, local)
-        if wrapped is not None and applied and any(counts):
-            # Cannot happen while DeepSpeed honours its overflow check (see _skip_update).
-            raise NonFiniteTrainingError(
-                f"step {self.step + 1}: {self._reasons(counts)} but DeepSpeed applied the update; "
-                "enable its overflow check (bf16.check_grad_overflow) so such steps are skipped."
-            )
+        self.engine.verify_skip(counts, applied, self._reasons(counts), self.step + 1)
         return counts
-
-    def _skip_update(self) -> None:
-        """No optimizer, schedule or EMA step; the caller zeroes the gradients. Under DeepSpeed
-        the engine already skipped (and cleared) inside backward()."""
-        scaler = getattr(self.accelerator, "scaler", None)
-        if scaler is not None and scaler.is_enabled():
-            scaler.update()  # the inf checks of this step's unscale_ lower the scale as usual
 
     def _reasons(self, counts: Sequence[int]) -> str:
         world = self.world_size
@@ -557,34 +587,40 @@ class Trainer:
                 "Fix the data (or raise --trainer.max_consecutive_skips) and resume with --resume=true."
             )
 
-    def _clip_gradients(self) -> float | None:
-        acc = self.accelerator
-        clip = self.plan.grad_clip_norm
-        if self.plan.strategy == "deepspeed":
-            norm = acc.clip_grad_norm_(self.policy.parameters(), clip)  # DeepSpeed clips; this reads the norm
-        elif clip > 0:
-            norm = acc.clip_grad_norm_(self.policy.parameters(), clip)
-        else:
-            if getattr(acc, "scaler", None) is not None:
-                acc.unscale_gradients()  # read the true norm (and record the scaler's inf checks)
-            norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), float("inf"))
-        if norm is None:
-            return None
-        return float(norm.item() if isinstance(norm, torch.Tensor) else norm)
-
     def teardown(self, synchronize: bool = True) -> None:
-        """End training; after a failure, skip the barrier (other ranks may be gone)."""
-        if self.accelerator is None:
-            self.run_log.close()
-            return
+        """End training on this rank: close the run log, meet the other ranks (``synchronize``;
+        skipped after a failure only this rank may have seen: the others may be gone) and destroy
+        the process group (every rank, also after a failure, so that no rank exits with a live
+        group: gloo aborts such a process), then reset Accelerate's state."""
         try:
             self.run_log.close()
-            if synchronize:
+            if self.accelerator is not None and synchronize:
                 self.accelerator.wait_for_everyone()
-                self.accelerator.end_training()
         finally:
-            from accelerate.state import AcceleratorState, GradientState
+            if self.accelerator is not None:
+                _destroy_process_group()
+                from accelerate.state import AcceleratorState, GradientState
 
-            # Let a later Trainer in the same process start from a clean Accelerate state.
-            AcceleratorState._reset_state(reset_partial_state=True)
-            GradientState._reset_state()
+                # Let a later Trainer in the same process start from a clean Accelerate state.
+                AcceleratorState._reset_state(reset_partial_state=True)
+                GradientState._reset_state()
+
+
+def _destroy_process_group() -> None:
+    """``torch.distributed.destroy_process_group()`` where one is live (what ``end_training`` does)."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+
+
+def _check_dataset(cfg: TrainConfig) -> None:
+    """The pre-flight dataset check; a dataset on disk that would not train is ``DATASET_INVALID``
+    (the status a dry run gives it), one only unavailable offline a set-up error."""
+    try:
+        check_dataset_available(cfg)
+    except DatasetUnavailableError:
+        raise
+    except TrainerSetupError as e:
+        e.exit_status = ExitStatus.DATASET_INVALID
+        raise

@@ -9,7 +9,7 @@
 #SBATCH --open-mode=append
 #SBATCH --output=%x-%j.out
 #
-# Multi-node training under SLURM: the same `accelerate launch` on every node (one srun task
+# Multi-node training under SLURM: the same `accelerate launch` (lerobot-layerroute-launch, whose exit status is the ranks') on every node (one srun task
 # per node), each with its machine rank, through a paper run script (recipes/runs/...) and
 # recipes/launch.sh's layerroute_launch. Submit from the repository root (on a filesystem
 # every node sees):

@@ -17,6 +17,9 @@ Memory planning (``lerobot-layerroute-bench memory``) uses six more: :func:`memo
 :func:`memory_inputs`, :func:`memory_loss` (one training forward), :func:`memory_inference`
 (the per-observation inference caches), :func:`memory_param_groups` and
 :func:`memory_settings` (what a training config fixes of a plan).
+
+The GPU check (``scripts/gpu_check.py``) uses :func:`device_check` (a
+:class:`~lerobot_layerroute.policies.device_check.DeviceCheckSpec`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from torch import nn
 
 from lerobot_layerroute.routing import RoutingConfig
 
+from ..device_check import DeviceCheckSpec, LocalDir
 from .configuration_pi05_layerroute import PI05LayerRouteConfig
 from .modeling_pi05_layerroute import (
     PI05LayerRoutePolicy,
@@ -257,3 +261,16 @@ def memory_param_groups(model: PI05LayerRoutePytorch) -> list[list[nn.Parameter]
         if param.requires_grad:
             groups["routing" if name.startswith("layerroute.") else "base"].append(param)
     return [group for group in groups.values() if group]
+
+
+# ----------------------------------------------------------------- device check
+def device_check(preset: str, *, bfloat16: bool, local_dir: LocalDir) -> DeviceCheckSpec:
+    """The GPU check's pi0.5 (``scripts/gpu_check.py``): LeRobot's own bf16 mode for inference
+    (the training step: bf16 autocast over float32 weights), checkpointing every PaliGemma
+    and expert layer; no local files (``local_dir`` unused)."""
+    return DeviceCheckSpec(
+        inference_fields={"dtype": "bfloat16"} if bfloat16 else {},
+        training_fields={"gradient_checkpointing": True},
+        precision="policy dtype=bfloat16 (LeRobot's own bf16 mode)" if bfloat16 else "float32",
+        checkpointing="pi05 gradient_checkpointing=true (every PaliGemma and expert layer)",
+    )

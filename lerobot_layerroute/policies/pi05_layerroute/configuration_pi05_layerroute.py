@@ -51,6 +51,10 @@ class PI05LayerRouteConfig(PI05Config):
     #: static shapes), with LeRobot's ``compile_mode``; the prefix stays eager. Narrower than
     #: ``compile_model`` (LeRobot's: all of ``sample_actions`` and the training ``forward``).
     compile_denoise_step: bool = False
+    #: Inference: ``torch.compile`` the whole sampling (the prefix pass and the denoising loop,
+    #: static shapes) with ``compile_mode`` (issue 23; ``"reduce-overhead"`` on CUDA adds CUDA
+    #: graphs); it supersedes ``compile_denoise_step``. RTC inference stays eager.
+    compile_sampling: bool = False
     #: Camera frames are resized (with padding) to this; None: the preset's size (224 at ``full``).
     image_resolution: tuple[int, int] | None = None
     #: Evaluation of a multi-source checkpoint (``--dataset.mixture``): the source whose

@@ -39,6 +39,7 @@ from lerobot_layerroute.routing import (
     RoutingRecorder,
     attention_mask,
     boundary_slot,
+    folded_queries,
     masked_mean,
     mix_candidates,
     online_causal_boundaries,
@@ -99,6 +100,9 @@ class RouteState:
     plans: dict[int, RoutePlan] = field(default_factory=dict)
     projected: dict[int, Tensor] = field(default_factory=dict)
     adapter_mask: Tensor | None = None
+    #: Inference: every reread site's folded query [S, D_a + 1] (row = layer), computed once per
+    #: observation; with it each denoising step keeps its reread sources in a preallocated buffer.
+    reread_queries: Tensor | None = None
 
 
 class PI05LayerRoute(nn.Module):
@@ -112,8 +116,9 @@ class PI05LayerRoute(nn.Module):
         )
         needed = {h for site in self.sites for h in site.boundaries}
         self.needed_boundaries: frozenset[int] = frozenset(needed)
+        # A state retained after the last layer is read by no site: it is not kept.
         self.retained_layers: frozenset[int] = frozenset(
-            routing.action_memory_layers if routing.reread else []
+            r for r in (routing.action_memory_layers if routing.reread else []) if r < spec.expert.depth - 1
         )
 
     @property
@@ -158,6 +163,18 @@ class PI05LayerRoute(nn.Module):
             if self.pools_keys:
                 state.pooled_bank[boundary] = masked_mean(hidden, state.vlm_mask)
 
+    def store_bank(self, hidden: dict[int, Tensor], state: RouteState) -> None:
+        """Put all VLM boundary states of one prefix pass into the bank at once (inference).
+
+        Same as :meth:`store_boundary` for each, with every needed boundary pooled in one
+        masked mean over their stack.
+        """
+        needed = sorted(h for h in hidden if h in self.needed_boundaries)
+        state.bank.update({h: hidden[h] for h in needed})
+        if self.pools_keys and needed:
+            pooled = masked_mean(torch.stack([hidden[h] for h in needed], dim=1), state.vlm_mask)
+            state.pooled_bank.update({h: pooled[:, i] for i, h in enumerate(needed)})
+
     @torch.no_grad()
     def prepare_inference(self, state: RouteState) -> None:
         """Per-observation work of the inference path, shared by every Euler step.
@@ -170,6 +187,8 @@ class PI05LayerRoute(nn.Module):
         function, up to float rounding.
         """
         state.adapter_mask = attention_mask(state.vlm_mask)
+        if self.routing.reread:
+            state.reread_queries = folded_queries([site.reread for site in self.sites])
         for site in self.sites:
             if site.router is None:
                 continue
@@ -177,7 +196,11 @@ class PI05LayerRoute(nn.Module):
             if site.router.uses_query and site.router.num_candidates > 1:
                 pooled = torch.stack([state.pooled_bank[h] for h in site.boundaries], dim=1)
                 keys = site.router.candidate_keys(pooled)
-            candidates = torch.stack([state.bank[h] for h in site.boundaries], dim=1)
+            candidates = (
+                torch.stack([state.bank[h] for h in site.boundaries], dim=1)
+                if len(site.boundaries) > 1
+                else state.bank[site.boundaries[0]].unsqueeze(1)
+            )
             plan = site.router.plan(candidates.shape[0], candidates.device, keys)
             projected = site.adapter.project_context_heads(candidates)  # [B, K, 2, H, T_v, d_h]
             state.plans[site.layer] = plan
@@ -215,14 +238,20 @@ class PI05LayerRoute(nn.Module):
         if site.reread is None:
             return current
         # initial + states retained after layers below this one (appended in order) + current
-        a_hat, rho = site.reread.read(state.action_memory, current)
+        query = None if state.reread_queries is None else state.reread_queries[site.layer]
+        a_hat, rho = site.reread.read(state.action_memory, current, query)
         if state.recorder is not None:
             state.recorder.record_rho(site.layer, rho)
         return a_hat
 
-    def start_memory(self, state: RouteState) -> None:
-        """A fresh reread memory holding the pass's initial action state."""
-        state.action_memory = ActionMemory()
+    def start_memory(self, state: RouteState, buffered: bool = False) -> None:
+        """A fresh reread memory holding the pass's initial action state.
+
+        ``buffered`` (inference, no autograd): one preallocated buffer for the initial and the
+        retained states (:class:`ActionMemory` with a capacity).
+        """
+        capacity = 1 + len(self.retained_layers) if buffered else None
+        state.action_memory = ActionMemory(capacity=capacity)
         if self.routing.reread:
             state.action_memory.append(state.action_init)
 

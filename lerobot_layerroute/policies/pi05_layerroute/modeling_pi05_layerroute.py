@@ -192,7 +192,8 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
         if self.recorder is not None:
             self.recorder.begin_pass()
         state = dataclasses.replace(shared, action_init=action_init, recorder=self.recorder)
-        self.layerroute.start_memory(state)
+        buffered = shared.reread_queries is not None and not torch.is_grad_enabled()
+        self.layerroute.start_memory(state, buffered=buffered)
         return state
 
     def _new_state(self, prefix_pad_masks: Tensor, action_init: Tensor) -> RouteState:
@@ -304,8 +305,7 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
         cache = out.past_key_values
         kv = [(cache.layers[i].keys, cache.layers[i].values) for i in range(len(cache.layers))]
         routing = RouteState(vlm_mask=prefix_pad_masks)
-        for h, hidden in bank.items():
-            self.layerroute.store_boundary(h, hidden, routing)
+        self.layerroute.store_bank(bank, routing)
         if self.config.inference_cache:
             self.layerroute.prepare_inference(routing)
         return VLMContext(pad_masks=prefix_pad_masks, kv=kv, routing=routing)
@@ -342,14 +342,24 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
     def sample_actions(
         self, images, img_masks, tokens, masks, noise=None, num_steps=None, **kwargs
     ) -> Tensor:
-        """Euler integration from noise (LeRobot's loop) over routed denoising steps."""
+        """Euler integration from noise (LeRobot's loop) over routed denoising steps.
+
+        ``compile_sampling``: the prefix pass and the whole loop run as one compiled function.
+        """
         num_steps = self.config.num_inference_steps if num_steps is None else num_steps
         if noise is None:
             shape = (tokens.shape[0], self.config.chunk_size, self.config.max_action_dim)
             noise = self.sample_noise(shape, tokens.device)
+        if self.config.compile_sampling and not self._rtc_enabled():
+            sample = compiled_method(self, "integrate", self.config.compile_mode)
+            return sample(images, img_masks, tokens, masks, noise, num_steps)
+        return self.integrate(images, img_masks, tokens, masks, noise, num_steps, **kwargs)
+
+    def integrate(self, images, img_masks, tokens, masks, noise: Tensor, num_steps: int, **kwargs) -> Tensor:
+        """The prefix pass, then ``num_steps`` Euler steps from ``noise`` (what ``compile_sampling`` compiles)."""
         context = self.encode_context(images, img_masks, tokens, masks)
         step = self.denoise_step_routed
-        if self.config.compile_denoise_step:
+        if self.config.compile_denoise_step and not self.config.compile_sampling:
             step = compiled_method(self, "denoise_step_routed", self.config.compile_mode)
         return euler_integrate(
             lambda x_t, t: step(context, x_t, t),

@@ -5,7 +5,8 @@ The same four functions as every policy package (see
 decoder over 300 tokens (on ``inputs_embeds``; the vision tower, the same for every
 variant, is reported as ``extra["vision_tower_2x"]`` = 2 x params x patches of two 224x224
 views), then the action DiT with LayerRoute for 4 Euler steps, batch 1. Memory planning:
-the same six ``memory_*`` functions too, on an already tokenised batch.
+the same six ``memory_*`` functions too, on an already tokenised batch. The GPU check:
+:func:`device_check`.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from torch import nn
 
 from lerobot_layerroute.routing import RoutingConfig
 
+from ..device_check import DeviceCheckSpec, LocalDir
 from .backbone import QWEN3_VL_TOKEN_IDS, build_full_size_vlm_on_meta, qwen3_vl_config
 from .configuration_starvla_layerroute import StarVLALayerRouteConfig
 from .modeling_starvla_layerroute import StarVLALayerRoutePolicy, StarVLALayerRoutePytorch
@@ -280,3 +282,40 @@ def memory_param_groups(model: StarVLALayerRoutePytorch) -> list[list[nn.Paramet
         else:
             groups["action"].append(param)
     return [group for group in groups.values() if group]
+
+
+# ----------------------------------------------------------------- device check
+#: The offline Qwen3-VL-4B architecture (no weights) the full-size device check builds on.
+FULL_ARCHITECTURE = "qwen3_vl_4b"
+
+
+def _bf16_keep_routing(policy: StarVLALayerRoutePolicy) -> None:
+    """bf16 weights except the LayerRoute modules (router statistics stay float32)."""
+    policy.to(torch.bfloat16)
+    policy.model.layerroute.float()
+
+
+def _vlm_checkpointing(policy: StarVLALayerRoutePolicy) -> None:
+    policy.model.vlm.model.gradient_checkpointing_enable(
+        gradient_checkpointing_kwargs={"use_reentrant": False}
+    )
+
+
+def device_check(preset: str, *, bfloat16: bool, local_dir: LocalDir) -> DeviceCheckSpec:
+    """The GPU check's StarVLA-pi (``scripts/gpu_check.py``): at ``full`` the Qwen3-VL-4B
+    architecture without weights (random initialisation, offline), at ``tiny`` the
+    :data:`TINY_PROCESSOR`; bf16 inference as bf16 weights (LayerRoute float32) under
+    autocast; transformers' gradient checkpointing of the Qwen-VL for the training step."""
+    if preset == "full":
+        fields = {"vlm_name_or_path": str(local_dir(FULL_ARCHITECTURE)), "load_vlm_weights": False}
+    else:
+        fields = {"tokenizer_name": str(local_dir(TINY_PROCESSOR))}
+    return DeviceCheckSpec(
+        inference_fields=fields,
+        training_fields=dict(fields),
+        prepare_inference=_bf16_keep_routing if bfloat16 else None,
+        prepare_training=_vlm_checkpointing,
+        inference_autocast=bfloat16,
+        precision="bf16 weights (LayerRoute modules float32) under bf16 autocast" if bfloat16 else "float32",
+        checkpointing="transformers gradient checkpointing of the Qwen-VL (the action DiT has none)",
+    )

@@ -130,6 +130,10 @@ class StarVLALayerRouteConfig(PreTrainedConfig):
     #: Inference: ``torch.compile`` the DiT velocity of each denoising step (static shapes);
     #: the VLM stays eager. ``compile_mode`` is passed to ``torch.compile``.
     compile_denoise_step: bool = False
+    #: Inference: ``torch.compile`` the whole sampling after the processor (the VLM pass, the
+    #: router caches and the denoising loop; static shapes) with ``compile_mode`` (issue 23);
+    #: it supersedes ``compile_denoise_step``.
+    compile_sampling: bool = False
     compile_mode: str = "default"
     #: With ``dit_width`` != the VLM width, project the cached VLM states to the DiT width.
     project_vlm: bool = False

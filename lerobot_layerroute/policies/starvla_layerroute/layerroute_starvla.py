@@ -31,6 +31,7 @@ from lerobot_layerroute.routing import (
     RoutingLayout,
     RoutingRecorder,
     fixed_boundaries,
+    folded_queries,
     masked_mean,
     mix_candidates,
     reread_memory_layers,
@@ -63,6 +64,9 @@ class VLMContext:
     #: Inference only: each cross block's route plan, and the mixture itself where alpha is fixed.
     plans: dict[int, RoutePlan] = field(default_factory=dict)
     mixtures: dict[int, Tensor] = field(default_factory=dict)
+    #: Inference: every block's folded reread query [num_blocks, D + 1], once per observation;
+    #: with it each denoising step keeps its reread sources in a preallocated buffer.
+    reread_queries: Tensor | None = None
 
 
 class StarVLALayerRoute(nn.Module):
@@ -94,7 +98,10 @@ class StarVLALayerRoute(nn.Module):
             if routing.reread
             else None
         )
-        self.retained = frozenset(routing.action_memory_layers if routing.reread else ())
+        # A state retained after the last block is read by no block: it is not kept.
+        self.retained = frozenset(
+            r for r in (routing.action_memory_layers if routing.reread else ()) if r < num_blocks - 1
+        )
 
     @property
     def vlm_layers(self) -> list[int]:
@@ -147,6 +154,8 @@ class StarVLALayerRoute(nn.Module):
         keys folded into the query projection, or the fixed alpha and its mixture for rules
         that ignore the action state.
         """
+        if self.rereads is not None:
+            context.reread_queries = folded_queries(list(self.rereads))
         if not self.routing.router:
             return
         batch, device = context.stacked.shape[0], context.stacked.device
@@ -167,7 +176,8 @@ class StarVLALayerRoute(nn.Module):
         if recorder is not None:
             recorder.begin_pass()
         a_init = a  # state entering the first router site (block 0), not detached
-        memory = ActionMemory()
+        queries = context.reread_queries if not torch.is_grad_enabled() else None
+        memory = ActionMemory(capacity=None if queries is None else 1 + len(self.retained))
         if self.rereads is not None:
             memory.append(a.detach())  # the initial state
         for b, block in enumerate(head.blocks):
@@ -182,7 +192,7 @@ class StarVLALayerRoute(nn.Module):
             h = block.attention_residual(a, temb, z, context.mask)
             if self.rereads is not None:
                 # detached initial + retained states below b (appended in order), current h
-                h, rho = self.rereads[b].read(memory, h)
+                h, rho = self.rereads[b].read(memory, h, None if queries is None else queries[b])
                 if recorder is not None:
                     recorder.record_rho(b, rho)
             a = block.ffn_residual(h)

@@ -85,7 +85,11 @@ class StarVLALayerRoutePytorch(RoutedModel, nn.Module):
     ) -> VLMContext:
         """Run the VLM once: cached states per layer, the valid-token mask and the router caches."""
         inputs = self.vlm.prepare_inputs(images, instructions)
-        out = self.vlm(**inputs.to(self.head.future_tokens.weight.device))
+        return self.encode_inputs(dict(inputs.to(self.head.future_tokens.weight.device)), inference)
+
+    def encode_inputs(self, inputs: dict[str, Tensor], inference: bool = False) -> VLMContext:
+        """:meth:`encode_context` from the processor's tensors (the VLM pass onwards)."""
+        out = self.vlm(**inputs)
         states = dict(zip(self.vlm.layers, out.states, strict=True))
         if self.vlm_proj is not None:
             states = {n: self.vlm_proj(v.to(self.vlm_proj.weight.dtype)) for n, v in states.items()}
@@ -136,17 +140,27 @@ class StarVLALayerRoutePytorch(RoutedModel, nn.Module):
 
     @torch.no_grad()
     def sample_actions(self, images, instructions, state, noise: Tensor | None = None) -> Tensor:
-        """Forward-Euler integration from noise (t = 0) to actions (t = 1)."""
-        context = self.encode_context(images, instructions, inference=True)
-        batch = len(instructions)
+        """Forward-Euler integration from noise (t = 0) to actions (t = 1).
+
+        ``compile_sampling``: everything after the processor runs as one compiled function.
+        """
+        device = self.head.future_tokens.weight.device
+        inputs = dict(self.vlm.prepare_inputs(images, instructions).to(device))
         if noise is None:
-            shape = (batch, self.config.chunk_size, self.head.action_dim)
-            noise = torch.randn(shape, device=self.head.future_tokens.weight.device)
+            shape = (len(instructions), self.config.chunk_size, self.head.action_dim)
+            noise = torch.randn(shape, device=device)
+        if self.config.compile_sampling:
+            return compiled_method(self, "integrate", self.config.compile_mode)(inputs, state, noise)
+        return self.integrate(inputs, state, noise)
+
+    def integrate(self, inputs: dict[str, Tensor], state: Tensor | None, noise: Tensor) -> Tensor:
+        """The VLM pass, then the Euler steps from ``noise`` (what ``compile_sampling`` compiles)."""
+        context = self.encode_inputs(inputs, inference=True)
         x = noise
         velocity = self.velocity
-        if self.config.compile_denoise_step:
+        if self.config.compile_denoise_step and not self.config.compile_sampling:
             velocity = compiled_method(self, "velocity", self.config.compile_mode)
-        steps = self.config.num_inference_steps
+        steps, batch = self.config.num_inference_steps, noise.shape[0]
         for k in range(steps):
             t_discrete = torch.full(
                 (batch,), int(k / steps * self.head.spec.timestep_buckets), device=x.device

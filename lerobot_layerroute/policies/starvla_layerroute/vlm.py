@@ -54,6 +54,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from ... import hub_offline
+
 #: Default VLM of StarVLA-pi.
 DEFAULT_VLM = "Qwen/Qwen3-VL-4B-Instruct"
 #: The config field that lists the cached VLM layers (used in error messages).
@@ -65,7 +67,7 @@ class VLMNotAvailableError(OSError):
 
 
 def _not_available(name_or_path: str, err: BaseException) -> VLMNotAvailableError:
-    offline = os.environ.get("HF_HUB_OFFLINE", "").strip().lower() in {"1", "true", "yes", "on"}
+    offline = hub_offline()
     hint = (
         " HF_HUB_OFFLINE is set, so nothing can be downloaded: point the VLM id at a local directory "
         "(with config.json, the processor files and the weights) or pre-populate the Hugging Face cache."

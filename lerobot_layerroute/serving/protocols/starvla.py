@@ -68,8 +68,9 @@ import numpy as np
 from ...policies.normalization import NormSourceError
 from .. import msgpack_numpy
 from ..inputs import describe
-from ..policy import MalformedObservationError
-from . import Protocol
+from ..policy import MalformedObservationError, ServedPolicy
+from . import openpi
+from .base import Protocol, ServeOptions
 
 logger = logging.getLogger(__name__)
 
@@ -79,6 +80,8 @@ UNNORM_KEY = "unnorm_key"
 #: Arguments StarVLA's evaluators pass to their framework's ``predict_action``; ignored here.
 FRAMEWORK_ARGUMENTS = ("do_sample", "use_ddim", "num_ddim_steps", "cfg_scale")
 _INFER_TYPES = ("infer", "predict_action")
+#: Examples one request may carry unless ``--max-batch-size`` says otherwise.
+MAX_EXAMPLES = 16
 
 
 def camera_order(camera_map: Mapping[str, str]) -> list[str] | None:
@@ -108,7 +111,9 @@ class StarVLAProtocol(Protocol):
 
     name = "starvla"
 
-    def __init__(self, policy, camera_keys: Sequence[str] | None = None, max_examples: int = 16) -> None:
+    def __init__(
+        self, policy, camera_keys: Sequence[str] | None = None, max_examples: int = MAX_EXAMPLES
+    ) -> None:
         super().__init__(policy)
         if max_examples < 1:
             raise ValueError(f"max_examples must be >= 1, got {max_examples}")
@@ -122,13 +127,17 @@ class StarVLAProtocol(Protocol):
                 f"({', '.join(policy.image_features) or 'none'})"
             )
 
+    @property
+    def examples_per_frame(self) -> int:
+        return self.max_examples
+
     # -- frames ----------------------------------------------------------------------------
     @property
     def metadata(self) -> dict[str, Any]:
         policy = self.policy
         first = policy.image_features[self.camera_keys[0]] if self.camera_keys else None
         return {
-            **policy.metadata,
+            **openpi.metadata(policy),
             "env": "starvla_policy_server",
             "protocol": "starvla-msgpack-numpy",
             "action_chunk_size": policy.chunk_size,
@@ -328,3 +337,22 @@ class StarVLAProtocol(Protocol):
                 "error": {"message": str(error), "type": type(error).__name__},
             }
         )
+
+
+def make(policy: ServedPolicy, options: ServeOptions) -> StarVLAProtocol:
+    """StarVLA's policy-server messages (SimplerEnv, RoboCasa-GR1).
+
+    ``--max-batch-size`` examples per request (default :data:`MAX_EXAMPLES`); ``--camera-map
+    0=KEY,1=KEY`` orders ``image`` lists; warns about a ``--profile`` (StarVLA's clients convert
+    the raw actions themselves).
+    """
+    if policy.profile is not None:
+        logger.warning(
+            "--profile %s converts actions on the server; StarVLA's own evaluator clients convert the raw "
+            "actions again (Euler -> axis-angle, gripper): serve them without --profile",
+            policy.profile.name,
+        )
+    max_examples = MAX_EXAMPLES if options.max_batch_size is None else options.max_batch_size
+    return StarVLAProtocol(
+        policy, camera_keys=camera_order(policy.inputs.camera_map), max_examples=max_examples
+    )

@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from ..policy import MalformedObservationError, ServedPolicy
+from .base import ServeOptions
 
 INSTALL_HINT = "pip install 'lerobot_policy_layerroute[vla-eval]'"
 
@@ -393,52 +394,79 @@ async def _serve(
             tg.cancel_scope.cancel()
 
 
-def serve_vla_eval(policy: ServedPolicy, args: Any) -> int:
-    """Serve ``policy`` to vla-eval on ``ws://args.host:args.port`` until SIGINT / SIGTERM.
+class VlaEvalService:
+    """``--protocol vla-eval``: ``policy`` as a vla-eval model server on ``ws://host:port``.
 
-    Uses ``args.max_batch_size`` (default 1) and, where the command has it, ``args.warmup``
-    (inferences before binding: vla-eval expects a server to be warm once it listens).
+    Reads ``max_batch_size`` (default 1), ``max_frame_bytes`` (default: the policy's) and
+    ``warmup`` (inferences before binding: vla-eval expects a server to be warm once it listens).
+    A bad option raises ``ValueError`` here, before anything is served.
     """
-    host, port = args.host, int(args.port)
-    max_batch_size = 1 if getattr(args, "max_batch_size", None) is None else int(args.max_batch_size)
+
+    def __init__(self, policy: ServedPolicy, options: ServeOptions) -> None:
+        self.policy = policy
+        self.options = options
+        self.max_batch_size = 1 if options.max_batch_size is None else int(options.max_batch_size)
+        self.model_server = LayerRouteModelServer(policy, max_batch_size=self.max_batch_size)
+        self.max_frame_bytes = int(options.max_frame_bytes or policy.max_frame_bytes())
+
+    def run(self) -> int:
+        """Serve until SIGINT / SIGTERM; 2 when the address cannot be bound."""
+        policy, model_server, max_batch_size = self.policy, self.model_server, self.max_batch_size
+        host, port, max_frame_bytes = self.options.host, int(self.options.port), self.max_frame_bytes
+        bound_frames(max_frame_bytes)
+        if self.options.warmup > 0 and hasattr(policy, "warm_up"):
+            logger.info("warmed up in %.0f ms", policy.warm_up(self.options.warmup))
+
+        def ready(bound: int) -> None:
+            print(f"[serve] {policy.config.type} from {policy.checkpoint} (vla-eval protocol)", flush=True)
+            print(
+                f"[serve] vla-eval {VLA_EVAL_VERSION}: {model_server.chunk_size} of {policy.chunk_size} "
+                f"actions per inference, batches up to {max_batch_size}",
+                flush=True,
+            )
+            print(f"[serve] frames up to {max_frame_bytes} bytes", flush=True)
+            print(f"[serve] listening on ws://{host}:{bound}", flush=True)
+
+        failed: BaseException | None = None
+        start = time.monotonic()
+        on_main_thread = threading.current_thread() is threading.main_thread()
+        try:
+            try:
+                anyio.run(_serve, model_server, host, port, ready, on_main_thread)
+            except* OSError as group:  # the address is taken or cannot be bound
+                failed = group
+                while isinstance(failed, BaseExceptionGroup):  # task groups nest their errors
+                    failed = failed.exceptions[0]
+        except KeyboardInterrupt:
+            pass
+        if failed is not None:
+            print(f"lerobot-layerroute-serve: cannot listen on {host}:{port}: {failed}", file=sys.stderr)
+            return 2
+        print(
+            f"[serve] stopped after {time.monotonic() - start:.0f} s: {model_server.summary()}",
+            flush=True,
+        )
+        return 0
+
+
+def make_service(policy: ServedPolicy, options: ServeOptions) -> VlaEvalService:
+    """allenai's vla-evaluation-harness (its own ``PredictModelServer``; extra ``[vla-eval]``)."""
+    return VlaEvalService(policy, options)
+
+
+def serve_vla_eval(policy: ServedPolicy, args: Any) -> int:
+    """Serve ``policy`` to vla-eval with the command's ``args`` (host, port, max_batch_size,
+    max_frame_bytes, warmup where it has them) until SIGINT / SIGTERM."""
+    options = ServeOptions(
+        host=args.host,
+        port=int(args.port),
+        warmup=int(getattr(args, "warmup", 0) or 0),
+        max_frame_bytes=getattr(args, "max_frame_bytes", None),
+        max_batch_size=getattr(args, "max_batch_size", None),
+    )
     try:
-        model_server = LayerRouteModelServer(policy, max_batch_size=max_batch_size)
+        service = make_service(policy, options)
     except ValueError as e:
         print(f"lerobot-layerroute-serve: {e}", file=sys.stderr)
         return 2
-    max_frame_bytes = getattr(args, "max_frame_bytes", None) or policy.max_frame_bytes()
-    bound_frames(int(max_frame_bytes))
-    warmup = int(getattr(args, "warmup", 0) or 0)
-    if warmup > 0 and hasattr(policy, "warm_up"):
-        logger.info("warmed up in %.0f ms", policy.warm_up(warmup))
-
-    def ready(bound: int) -> None:
-        print(f"[serve] {policy.config.type} from {policy.checkpoint} (vla-eval protocol)", flush=True)
-        print(
-            f"[serve] vla-eval {VLA_EVAL_VERSION}: {model_server.chunk_size} of {policy.chunk_size} actions "
-            f"per inference, batches up to {max_batch_size}",
-            flush=True,
-        )
-        print(f"[serve] frames up to {max_frame_bytes} bytes", flush=True)
-        print(f"[serve] listening on ws://{host}:{bound}", flush=True)
-
-    failed: BaseException | None = None
-    start = time.monotonic()
-    on_main_thread = threading.current_thread() is threading.main_thread()
-    try:
-        try:
-            anyio.run(_serve, model_server, host, port, ready, on_main_thread)
-        except* OSError as group:  # the address is taken or cannot be bound
-            failed = group
-            while isinstance(failed, BaseExceptionGroup):  # task groups nest their errors
-                failed = failed.exceptions[0]
-    except KeyboardInterrupt:
-        pass
-    if failed is not None:
-        print(f"lerobot-layerroute-serve: cannot listen on {host}:{port}: {failed}", file=sys.stderr)
-        return 2
-    print(
-        f"[serve] stopped after {time.monotonic() - start:.0f} s: {model_server.summary()}",
-        flush=True,
-    )
-    return 0
+    return service.run()

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import DatasetCheckError, DatasetFormatError
+from ..errors import DatasetCheckError, DatasetFormatError
 
 #: The converter of published v2.x folders (``lerobot_layerroute.prepare``).
 PREPARE_COMMAND = "lerobot-layerroute-prepare --input_dir={src} --output_dir={dst}"

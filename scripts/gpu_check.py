@@ -1,16 +1,20 @@
-"""One prepared GPU check of both LayerRoute policies, written to one JSON file.
+"""One prepared GPU check of the LayerRoute policies, written to one JSON file (a tool, not library).
 
-At the ``full`` preset with random weights (nothing is downloaded), bf16, for ``pi05`` and
-``starvla``:
+At the ``full`` preset with random weights (nothing is downloaded), bf16, for every
+registered policy (``pi05`` and ``starvla``); what each policy needs (config fields, bf16
+casts, checkpointing, offline files) is its ``benchmark.device_check`` (issue 22):
 
 * **latency**: batch-1 inference of static / router-only / full with the paper's protocol
   (50 warm-up, 100 timed, interleaved; median and mean), for pi05 also LeRobot's own
   ``PI05Policy`` on the same weights (the ``lerobot`` row, with ``*_ratio_to_lerobot``), in
-  three modes: ``eager``, ``compile`` (``torch.compile`` of the denoising step; LeRobot's
-  ``compile_model`` for its row) and ``cudagraphs`` (the same with
-  ``compile_mode=reduce-overhead``);
-* **training**: one AdamW step (bf16 autocast over float32 weights, gradient checkpointing,
-  clipping) of static and full at the largest micro-batch the memory planner
+  three modes: ``eager``, ``compile`` (``compile_sampling``: ``torch.compile`` of the whole
+  sampling, the prefix pass and the denoising loop; LeRobot's ``compile_model`` for its row)
+  and ``cudagraphs`` (the same with ``compile_mode=reduce-overhead``: CUDA graphs), so one
+  call gives the paper's Table 10 row (issue 23);
+* **training**: one step of the policy's own ``forward`` and the library's optimizer
+  (:func:`lerobot_layerroute.training.optim.build_optimizer`, the policy preset's AdamW in the
+  paper recipe's fused implementation; bf16 autocast over float32 weights, gradient
+  checkpointing, clipping) of static and full at the largest micro-batch the memory planner
   (:mod:`lerobot_layerroute.bench.memory`, one device, ``ddp``) says fits, the measured peak
   (``torch.cuda.max_memory_allocated``) next to the planned one, and the step-time ratio
   routed / static.
@@ -24,6 +28,8 @@ what ran, what stopped early or failed, what was skipped, and why.
     scripts/gpu_check.sh [--device cuda|cpu] [--preset full|tiny] [--out outputs/gpu_check.json]
     scripts/gpu_check.sh --device cpu --preset tiny      # the CI form: well under two minutes
 
+``scripts/gpu_check.sh`` runs this file (``python scripts/gpu_check.py``) under a time limit.
+
 On a CPU the CUDA-graph mode is skipped (it needs CUDA), and so is ``compile`` unless asked
 for with ``--phases`` (inductor's CPU compile of every variant takes minutes on few cores).
 """
@@ -33,6 +39,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import gc
+import importlib.metadata
 import json
 import os
 import platform
@@ -48,7 +55,25 @@ from typing import Any
 
 import torch
 
-POLICIES = ("pi05", "starvla")
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a program from a checkout: the package beside it
+    sys.path.insert(0, str(REPO))
+
+from lerobot_layerroute.bench import memory  # noqa: E402
+from lerobot_layerroute.bench.latency import (  # noqa: E402
+    INPUT_FEATURES,
+    LEROBOT,
+    OUTPUT_FEATURES,
+    build_lerobot,
+    build_variants,
+    policy_features,
+    time_policies,
+    tiny_processor,
+)
+from lerobot_layerroute.bench.policies import benchmark_module, policy_names, routing_config  # noqa: E402
+
+#: Every registered LayerRoute policy (``pi05``, ``starvla``): a new one needs only its own folder.
+POLICIES = tuple(policy_names())
 MODES = ("eager", "compile", "cudagraphs")
 #: torch.compile mode of each latency mode.
 COMPILE_MODES = {"eager": None, "compile": "default", "cudagraphs": "reduce-overhead"}
@@ -69,8 +94,6 @@ RESERVE_S = 10.0
 #: Seconds a latency phase leaves for every training phase still to come (training comes first).
 TRAIN_RESERVE_S = 60.0
 DEFAULT_BUDGET_S = 440.0
-#: The Qwen3-VL-4B-Instruct image processor's pixel budget (a 224x224 frame -> 256x256).
-QWEN3_VL_PIXELS = {"shortest_edge": 65_536, "longest_edge": 16_777_216}
 
 
 class Check:
@@ -106,6 +129,8 @@ class Check:
         self.current: str | None = None
         #: Built inference policies kept between latency modes of one policy: (policy, variants, batch).
         self.inference: tuple[str, dict, dict] | None = None
+        #: Each policy's ``benchmark.device_check`` spec, by policy.
+        self.specs: dict[str, Any] = {}
         self.planners: Planners | None = None
         #: Seconds the running phase leaves to the phases after it (see TRAIN_RESERVE_S).
         self.reserve = 0.0
@@ -143,12 +168,10 @@ def _clean(value: Any) -> Any:
 
 
 def environment(device: torch.device) -> dict[str, Any]:
-    import lerobot
-
     env: dict[str, Any] = {
         "python": platform.python_version(),
         "torch": torch.__version__,
-        "lerobot": getattr(lerobot, "__version__", None),
+        "lerobot": importlib.metadata.version("lerobot"),
         "cuda": torch.version.cuda,
         "threads": torch.get_num_threads(),
     }
@@ -181,56 +204,30 @@ def _build_on(device: torch.device):
         yield
 
 
-def starvla_full_vlm_dir(workdir: Path) -> Path:
-    """A local Qwen3-VL-4B directory without weights: its architecture (``config.json``) and an
-    offline processor with Qwen3-VL-4B-Instruct's image budget and patching (patch 16, merge 2);
-    the tokenizer is a small WordPiece one with the Qwen-VL special tokens (ids < vocab)."""
-    from transformers import AutoProcessor
-
-    from lerobot_layerroute.fixtures import qwen_vl
-    from lerobot_layerroute.policies.starvla_layerroute.backbone import qwen3_vl_config
-    from lerobot_layerroute.policies.starvla_layerroute.presets import STARVLA_PRESETS
-
-    out = workdir / "qwen3_vl_4b_random"
-    if (out / "config.json").exists():
-        return out
-    out.mkdir(parents=True)
-    _, ids = qwen_vl._build_processor(out, (), patch_size=16, processor_cls_name="Qwen3VLProcessor")
-    processor = AutoProcessor.from_pretrained(str(out))
-    processor.image_processor.size = dict(QWEN3_VL_PIXELS)
-    processor.save_pretrained(str(out))
-    token_ids = {
-        "image_token_id": ids[qwen_vl.IMAGE_PAD],
-        "video_token_id": ids[qwen_vl.VIDEO_PAD],
-        "vision_start_token_id": ids[qwen_vl.VISION_START],
-        "vision_end_token_id": ids[qwen_vl.VISION_END],
-    }
-    config = qwen3_vl_config(STARVLA_PRESETS["full"].vlm, token_ids)
-    config.text_config.pad_token_id = ids[qwen_vl.PAD]
-    config.save_pretrained(str(out))
-    return out
+def synchronize(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
-def policy_fields(check: Check, policy: str, *, training: bool) -> dict[str, Any]:
-    """Config fields of the check's policies: bf16 inference, offline full-size StarVLA."""
-    fields: dict[str, Any] = {}
-    if policy == "pi05":
-        if not training and check.args.dtype == "bfloat16":
-            fields["dtype"] = "bfloat16"  # LeRobot's own bf16 mode (the training step: autocast)
-        if training:
-            fields["gradient_checkpointing"] = True
-    elif policy == "starvla" and check.args.preset == "full":
-        vlm = starvla_full_vlm_dir(check.workdir)
-        fields.update(vlm_name_or_path=str(vlm), load_vlm_weights=False)
-    return fields
+def local_dir(workdir: Path) -> Any:
+    """The check's builder of the offline directories a policy's spec names, by kind."""
+    from lerobot_layerroute.fixtures import build_qwen3_vl_architecture
+
+    def build(kind: str) -> Path:
+        if kind == "qwen3_vl_4b":
+            return build_qwen3_vl_architecture(workdir / "qwen3_vl_4b_random")
+        return tiny_processor(kind, workdir)
+
+    return build
 
 
-def precision_note(policy: str, dtype: str) -> str:
-    if dtype != "bfloat16":
-        return "float32"
-    if policy == "pi05":
-        return "policy dtype=bfloat16 (LeRobot's own bf16 mode)"
-    return "bf16 weights (LayerRoute modules float32) under bf16 autocast"
+def spec_of(check: Check, policy: str):
+    """``policy``'s :class:`~lerobot_layerroute.policies.device_check.DeviceCheckSpec`."""
+    if policy not in check.specs:
+        check.specs[policy] = benchmark_module(policy).device_check(
+            check.args.preset, bfloat16=check.args.dtype == "bfloat16", local_dir=local_dir(check.workdir)
+        )
+    return check.specs[policy]
 
 
 def _autocast(device: torch.device, enabled: bool):
@@ -240,7 +237,7 @@ def _autocast(device: torch.device, enabled: bool):
 
 
 class Autocast:
-    """A policy whose inference runs under bf16 autocast (StarVLA has no dtype field)."""
+    """A policy whose inference runs under bf16 autocast (the spec's ``inference_autocast``)."""
 
     def __init__(self, policy, device: torch.device) -> None:
         self.policy, self.device = policy, device
@@ -258,30 +255,20 @@ class Autocast:
             return self.policy.predict_action_chunk(batch)
 
 
-def to_bf16_keep_routing(policy) -> None:
-    """bf16 weights except the LayerRoute modules (router statistics stay float32)."""
-    policy.to(torch.bfloat16)
-    routing = getattr(policy.model, "layerroute", None)
-    if routing is not None:
-        routing.float()
-
-
 def build_inference(check: Check, policy: str) -> tuple[dict, dict]:
-    from .latency import build_variants
-
     if check.inference is not None and check.inference[0] == policy:
         return check.inference[1], check.inference[2]
     _free(check)
     torch.manual_seed(0)
-    cast = check.args.dtype == "bfloat16" and policy != "pi05"
+    spec = spec_of(check, policy)
     with _build_on(check.device):
         variants, make_batch = build_variants(
             policy,
             check.args.preset,
             check.args.device,
             workdir=check.workdir,
-            fields=policy_fields(check, policy, training=False),
-            prepare=to_bf16_keep_routing if cast else None,
+            fields=spec.inference_fields,
+            prepare=spec.prepare_inference,
         )
     batch = make_batch()
     check.inference = (policy, variants, batch)
@@ -292,33 +279,31 @@ def build_inference(check: Check, policy: str) -> tuple[dict, dict]:
 
 
 def latency_phase(check: Check, policy: str, mode: str) -> dict[str, Any]:
-    from .latency import LEROBOT, build_lerobot, time_policies
-
     args, dev = check.args, check.device
     t0 = time.perf_counter()
+    spec = spec_of(check, policy)
     variants, batch = build_inference(check, policy)
     compile_mode = COMPILE_MODES[mode]
-    for p in variants.values():
-        p.config.compile_denoise_step = compile_mode is not None
+    for p in variants.values():  # the whole sampling: the prefix pass and the denoising loop
+        p.config.compile_sampling = compile_mode is not None
         p.config.compile_mode = compile_mode or "default"
     timed: dict[str, Any] = dict(variants)
     errors: dict[str, str] = {}
     if compile_mode is not None:
         torch._dynamo.reset()  # every mode compiles afresh, within dynamo's recompile limit
-    if policy == "pi05":
-        try:
-            with _build_on(dev):
-                native = build_lerobot(
-                    policy,
-                    variants["static"],
-                    compile_model=compile_mode is not None,
-                    compile_mode=compile_mode or "default",
-                )
-            if native is not None:
-                timed[LEROBOT] = native
-        except Exception as err:  # recorded; the variants still run
-            errors[LEROBOT] = f"{type(err).__name__}: {err}"[:2000]
-    if args.dtype == "bfloat16" and policy != "pi05":
+    try:  # LeRobot's own policy, where the policy's benchmark builds one (None otherwise)
+        with _build_on(dev):
+            native = build_lerobot(
+                policy,
+                variants["static"],
+                compile_model=compile_mode is not None,
+                compile_mode=compile_mode or "default",
+            )
+        if native is not None:
+            timed[LEROBOT] = native
+    except Exception as err:  # recorded; the variants still run
+        errors[LEROBOT] = f"{type(err).__name__}: {err}"[:2000]
+    if spec.inference_autocast:
         timed = {v: Autocast(p, dev) for v, p in timed.items()}
     build_s = time.perf_counter() - t0
     counters_before = _cudagraph_skips()
@@ -343,7 +328,8 @@ def latency_phase(check: Check, policy: str, mode: str) -> dict[str, Any]:
     out: dict[str, Any] = {
         "status": "done" if done == args.iters and not errors else ("partial" if rows else "failed"),
         "compile_mode": compile_mode,
-        "precision": precision_note(policy, args.dtype),
+        "compile_sampling": compile_mode is not None,
+        "precision": spec.precision,
         "build_s": round(build_s, 2),
         "rows": rows,
         "errors": errors,
@@ -356,12 +342,10 @@ def latency_phase(check: Check, policy: str, mode: str) -> dict[str, Any]:
 
 
 def _cudagraph_skips() -> int:
-    try:
-        from torch._dynamo.utils import counters
+    """Inductor's count of graphs it ran without CUDA graphs (informative)."""
+    from torch._dynamo.utils import counters
 
-        return int(sum(counters["inductor"].get(k, 0) for k in ("cudagraph_skips",)))
-    except Exception:  # informative only
-        return 0
+    return int(counters["inductor"]["cudagraph_skips"])
 
 
 # ----------------------------------------------------------------- training
@@ -386,29 +370,10 @@ def device_bytes(device: torch.device) -> int:
     return int(psutil.virtual_memory().total)
 
 
-def _planner_module():
-    try:
-        from . import memory  # optional: the planner may not be installed
-    except ImportError as err:
-        return None, f"planner unavailable: {err}"
-    missing = [n for n in ("plan_training", "largest_micro_batch") if not hasattr(memory, n)]
-    if missing:
-        return None, f"planner unavailable: lerobot_layerroute.bench.memory lacks {', '.join(missing)}"
-    return memory, None
-
-
-def _peak_of(plan) -> int:
-    peak = getattr(plan, "peak_bytes", None)
-    return int(peak if peak is not None else plan.peak)
-
-
 def plan_worker(spec: dict[str, Any]) -> dict[str, Any]:
     """What the planner says for one policy: the largest micro-batch that fits and the plan at
     the micro-batch the check will use (run in a background process: minutes at full size)."""
     t0 = time.perf_counter()
-    memory, why = _planner_module()
-    if memory is None:
-        return {"status": why}
     from lerobot_layerroute.plugin import register_plugins
 
     register_plugins()
@@ -427,8 +392,7 @@ def plan_worker(spec: dict[str, Any]) -> dict[str, Any]:
         out["micro_batch"] = micro
         if micro >= 1:
             plan = memory.plan_training(policy, preset, micro_batch=micro, **kwargs)
-            row = plan.to_row() if hasattr(plan, "to_row") else dict(vars(plan))
-            out.update(status="done", plan=row, planned_peak_bytes=_peak_of(plan))
+            out.update(status="done", plan=plan.to_row(), planned_peak_bytes=int(plan.peak))
         else:
             out["status"] = "does not fit"
     except Exception as err:  # reported in the JSON
@@ -448,20 +412,15 @@ class Planners:
     def __init__(self, check: Check, policies: Sequence[str]) -> None:
         self.check, self.policies, self.procs, self.files = check, list(policies), {}, {}
         self.started: float | None = None
-        _, self.unavailable = _planner_module()
 
     def start(self) -> None:
         if self.started is not None:
             return
         self.started = time.perf_counter()
-        if self.unavailable:
-            return
         check, policies = self.check, self.policies
         args = check.args
         env = dict(os.environ, CUDA_VISIBLE_DEVICES="", OMP_NUM_THREADS=str(args.planner_threads))
-        env["PYTHONPATH"] = os.pathsep.join(
-            [str(Path(__file__).resolve().parents[2]), env.get("PYTHONPATH", "")]
-        )
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO), env.get("PYTHONPATH", "")])
         for policy in policies:
             spec = {
                 "policy": policy,
@@ -475,22 +434,18 @@ class Planners:
             spec_file.write_text(json.dumps(spec))
             self.files[policy] = (spec, check.workdir / f"plan_{policy}.out.json")
             self.procs[policy] = subprocess.Popen(
-                [sys.executable, "-m", "lerobot_layerroute.bench.gpu_check", "--plan-worker", str(spec_file)],
+                [sys.executable, str(Path(__file__).resolve()), "--plan-worker", str(spec_file)],
                 env=env,
                 stdout=subprocess.DEVNULL,
                 stderr=(check.workdir / f"plan_{policy}.log").open("w"),
             )
 
     def ready(self, policy: str) -> bool:
-        if self.unavailable:
-            return True
         proc = self.procs.get(policy)
         return proc is not None and proc.poll() is not None
 
     def result(self, policy: str, wait_s: float) -> dict[str, Any]:
         self.start()
-        if self.unavailable:
-            return {"status": self.unavailable}
         spec, result_file = self.files[policy]
         proc = self.procs[policy]
         try:
@@ -528,29 +483,16 @@ def _batch_of(batch: dict[str, Any], size: int) -> dict[str, Any]:
     return out
 
 
-def enable_checkpointing(policy_name: str, policy) -> str:
-    if policy_name == "pi05":
-        return "pi05 gradient_checkpointing=true (every PaliGemma and expert layer)"
-    vlm = getattr(getattr(policy.model, "vlm", None), "model", None)
-    if vlm is not None and hasattr(vlm, "gradient_checkpointing_enable"):
-        vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
-        return "transformers gradient checkpointing of the Qwen-VL (the action DiT has none)"
-    return "none available"
-
-
 def train_variant(
     check: Check, policy_name: str, variant: str, micro_batch: int, mixed_precision: str
 ) -> dict[str, Any]:
+    """Steps of the policy's own ``forward`` and the library's optimizer (the policy preset's
+    AdamW, :data:`~lerobot_layerroute.bench.memory.PAPER_DDP`'s implementation, as planned)."""
     from lerobot_layerroute.training.optim import build_optimizer
-
-    from .latency import INPUT_FEATURES, OUTPUT_FEATURES, _features, _sync, tiny_processor
-    from .policies import benchmark_module, routing_config
 
     dev, args = check.device, check.args
     workloads = benchmark_module(policy_name)
-    fields = policy_fields(check, policy_name, training=True)
-    if args.preset == "tiny" and getattr(workloads, "TINY_PROCESSOR", None):
-        fields["tokenizer_name"] = str(tiny_processor(workloads.TINY_PROCESSOR, check.workdir))
+    spec = spec_of(check, policy_name)
     out: dict[str, Any] = {"micro_batch": micro_batch}
     cuda = dev.type == "cuda"
     policy = optimizer = batch = None
@@ -562,22 +504,26 @@ def train_variant(
                 args.preset,
                 check.workdir,
                 device=args.device,
-                input_features=_features(INPUT_FEATURES),
-                output_features=_features(OUTPUT_FEATURES),
-                **fields,
+                input_features=policy_features(INPUT_FEATURES),
+                output_features=policy_features(OUTPUT_FEATURES),
+                **spec.training_fields,
             )
         policy.to(dev)
-        out["gradient_checkpointing"] = enable_checkpointing(policy_name, policy)
-        optimizer = build_optimizer(policy, policy.config.get_optimizer_preset())
+        if spec.prepare_training is not None:
+            spec.prepare_training(policy)
+        out["gradient_checkpointing"] = spec.checkpointing
+        preset, adamw = policy.config.get_optimizer_preset(), memory.PAPER_DDP["adamw_implementation"]
+        optimizer = build_optimizer(policy, preset, adamw)
+        out["adamw_implementation"] = adamw
         batch = _batch_of(workloads.example_batch(policy, args.device), micro_batch)
         params = [p for p in policy.parameters() if p.requires_grad]
-        clip = float(getattr(policy.config, "optimizer_grad_clip_norm", 1.0) or 0.0)
+        clip = float(preset.grad_clip_norm or 0.0)
         policy.train()
         if cuda:
             torch.cuda.reset_peak_memory_stats(dev)
         step_ms: list[float] = []
         for i in range(1 + args.train_steps):  # the first allocates AdamW's moments: not timed
-            _sync(dev)
+            synchronize(dev)
             t = time.perf_counter()
             with _autocast(dev, mixed_precision == "bf16"):
                 loss, _ = policy.forward(batch)
@@ -586,7 +532,7 @@ def train_variant(
                 torch.nn.utils.clip_grad_norm_(params, clip)
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
-            _sync(dev)
+            synchronize(dev)
             if i:
                 step_ms.append((time.perf_counter() - t) * 1e3)
             if not torch.isfinite(loss.detach()).item():
@@ -625,7 +571,7 @@ def train_phase(check: Check, policy: str) -> dict[str, Any]:
     wait_s = check.left() - MIN_START_S["train"]
     planner = check.planners.result(policy, wait_s) if check.planners else {"status": "not started"}
     out: dict[str, Any] = {
-        "optimizer": "AdamW (the policy preset), clipping, "
+        "optimizer": f"AdamW (the policy preset, {memory.PAPER_DDP['adamw_implementation']}), clipping, "
         + ("bf16 autocast over float32 weights" if mixed_precision == "bf16" else "float32"),
         "planner": planner,
     }
