@@ -75,6 +75,7 @@ def test_paper_ablation_dry_run_resolves(script, tmp_path):
     assert not (tmp_path / f"libero_{policy}").exists()  # a dry run writes nothing
 
 
+@pytest.mark.slow
 def test_both_tables_of_a_policy_share_the_static_and_full_runs(tmp_path):
     """Table 7's current-state route is Table 6's full run (same directory), so it is trained once."""
 

@@ -174,6 +174,7 @@ def test_plan_agrees_under_ddp_settings(policy, bucket_view, adamw, capsys):
     assert planned.gradient_as_bucket_view is bucket_view and planned.adamw_implementation == adamw
 
 
+@pytest.mark.slow
 def test_bucket_view_and_fused_adamw_save_what_they_hold():
     """``gradient_as_bucket_view``: DDP's buckets are the gradients, not a second copy of them;
     fused AdamW: no foreach temporaries. Where the optimizer step is the peak, each saves its

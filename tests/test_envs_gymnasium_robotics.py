@@ -226,6 +226,7 @@ def test_no_scripted_expert_for_adroit():
         FetchExpert(get_task("AdroitHandPen-v1"))
 
 
+@pytest.mark.slow
 def test_async_vector_env_in_worker_processes():
     cfg = GymnasiumRoboticsEnv(task="FetchPush-v4", observation_height=32, observation_width=32)
     vec = cfg.create_envs(n_envs=2, use_async_envs=True)["FetchPush-v4"][0]

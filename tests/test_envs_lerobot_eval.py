@@ -78,8 +78,8 @@ def _eval(checkpoint: Path, out: Path, task: str) -> tuple[int, str]:
     return run_streaming(cmd, env=subprocess_env(), timeout=EVAL_TIMEOUT_S, echo=False)
 
 
-#: FetchReach in `make test`; the other two tasks in `make test-all`.
-EVAL_TASKS = [t if t == "FetchReach-v4" else pytest.param(t, marks=pytest.mark.slow) for t in TASKS]
+#: Each task runs in `make test-all` (the shorter lerobot-eval checks of this file stay in `make test`).
+EVAL_TASKS = [pytest.param(t, marks=pytest.mark.slow) for t in TASKS]
 
 
 @pytest.mark.parametrize("task", EVAL_TASKS)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 
 import pi05_utils
+import pytest
 
 from lerobot_layerroute.fixtures import lerobot_train_command, run_streaming, subprocess_env
 from lerobot_layerroute.logs import IMPORT_UTILS_LOGGER, TORCHCODEC_FALLBACK, TorchcodecFallbackFilter
@@ -43,6 +44,7 @@ def test_loading_a_checkpoint_does_not_warn_about_its_vision_embedding(tmp_path,
     assert loaded.loading_report["new"] == []  # every tensor, patch embedding included, was loaded
 
 
+@pytest.mark.slow
 def test_plain_lerobot_train_prints_no_traceback(tmp_path, tiny_tokenizer_dir, synthetic_dataset):
     cmd = lerobot_train_command(
         dataset_root=synthetic_dataset.root,

@@ -209,6 +209,7 @@ def test_per_group_learning_rates_partition_the_parameters(tiny_qwen_vl_dir):
     }
 
 
+@pytest.mark.slow
 def test_repeated_batch_loss_falls(tiny_qwen_vl_dir):
     policy = tiny_policy(tiny_qwen_vl_dir)
     policy.train()

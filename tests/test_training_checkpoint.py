@@ -44,6 +44,7 @@ def tiny_args(tokenizer_dir: Path, dataset, output_dir: Path) -> list[str]:
     return tiny_train_args(tokenizer_dir, dataset, output_dir, extra=["--trainer.keep_last_checkpoints=2"])
 
 
+@pytest.mark.slow
 def test_kill_9_during_a_save_leaves_the_previous_checkpoint_loadable(
     tmp_path, tiny_tokenizer_dir, synthetic_dataset
 ):
