@@ -240,3 +240,81 @@ def test_buffered_memory_reads_what_forward_reads(dtype):
             memory.append(states[0])
     with pytest.raises(RuntimeError, match="no snapshots"):
         memory.snapshot()
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_producer_written_slot_reads_like_a_copied_current_state(dtype):
+    """Issue 23: a current state written into ``current_slot`` (``out=``) is read without a copy."""
+    from lerobot_layerroute.routing import ActionMemory, folded_queries
+
+    torch.manual_seed(4)
+    reread = ActionStateReread(16, init_std=0.5)
+    with torch.no_grad():
+        reread.norm.weight.uniform_(0.5, 1.5)
+    (query,) = folded_queries([reread])
+    states = [torch.randn(2, 5, 16).to(dtype) * s for s in (0.1, 3.0)]
+    a, b = torch.randn(2, 5, 16).to(dtype), torch.randn(2, 5, 16).to(dtype)
+    copied, written = ActionMemory(capacity=2), ActionMemory(capacity=2)
+    with torch.no_grad():
+        for s in states:
+            copied.append(s)
+            written.append(s)
+        a_copy, rho_copy = reread.read(copied, a + b, query)
+        slot = written.current_slot(a)
+        assert slot.shape == (2, 5, 16) and slot.dtype == torch.float32
+        current = torch.add(a, b, out=slot)
+        assert current is slot
+        before = written.stacked.clone()
+        a_slot, rho_slot = reread.read(written, current, query)
+        a_fwd, rho_fwd = reread([*states, a + b])
+    assert a_slot.dtype == dtype  # the producer's dtype, not the buffer's
+    torch.testing.assert_close(rho_slot, rho_copy, rtol=0, atol=0)
+    torch.testing.assert_close(a_slot, a_copy, rtol=0, atol=0)
+    torch.testing.assert_close(rho_slot, rho_fwd, rtol=1e-5, atol=1e-6)
+    tol = {"rtol": 1e-5, "atol": 1e-5} if dtype == torch.float32 else {"rtol": 0.02, "atol": 0.1}
+    torch.testing.assert_close(a_slot.float(), a_fwd.float(), **tol)
+    torch.testing.assert_close(written.stacked, before)  # the slot lies past the earlier states
+    # A different tensor that merely equals the slot's contents is still copied.
+    with torch.no_grad():
+        other = torch.randn(2, 5, 16).to(dtype)
+        _, rho_other = reread.read(written, other, query)
+        torch.testing.assert_close(rho_other, reread([*states, other])[1], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(slot, other.float())
+
+
+def test_unbuffered_memory_has_no_current_slot():
+    from lerobot_layerroute.routing import ActionMemory
+
+    with pytest.raises(RuntimeError, match="current slot"):
+        ActionMemory().current_slot(torch.zeros(1, 2, 4))
+
+
+#: Operators of one buffered read: one norm, one batched dot, one division, the softmax, one mix.
+READ_OPS = 5
+
+
+@pytest.mark.parametrize("written", [True, False])
+def test_buffered_read_operator_count_does_not_grow_with_the_sources(written):
+    """Issue 23: a site's read is READ_OPS operators (+1 copy unless the producer wrote the slot)."""
+    from lerobot_layerroute.bench.op_count import OpCounterMode
+    from lerobot_layerroute.routing import ActionMemory
+
+    width = 64
+    with torch.device("meta"):
+        reread = ActionStateReread(width)
+        query = reread.folded_query()
+        counts = {}
+        for n_earlier in (1, 5):
+            memory = ActionMemory(capacity=6)
+            for _ in range(n_earlier):
+                memory.append(torch.empty(1, 16, width))
+            a, b = torch.empty(1, 16, width), torch.empty(1, 16, width)
+            current = torch.add(a, b, out=memory.current_slot(a)) if written else a + b
+            counter = OpCounterMode()
+            with counter:
+                _, rho = reread.read(memory, current, query)
+            assert rho.shape == (1, 16, n_earlier + 1)
+            counts[n_earlier] = counter.counts
+            assert counter.total == READ_OPS + (0 if written else 1), (n_earlier, dict(counter.counts))
+            assert counter.counts["copy_"] == (0 if written else 1)
+    assert counts[1] == counts[5]

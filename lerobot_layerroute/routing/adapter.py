@@ -86,10 +86,11 @@ def attention_mask(vlm_mask: Tensor | None) -> Tensor | None:
     """The SDPA mask [B, 1, 1, T_v] of valid VLM tokens, or None when every token is valid.
 
     Prepared once per observation; None lets attention skip masking altogether (same result).
-    On the ``meta`` device (FLOP counting) the mask cannot be inspected and is kept.
+    On the ``meta`` device (FLOP counting) the mask cannot be inspected, and under
+    ``torch.compile`` inspecting it would break the graph: it is kept.
     """
     if vlm_mask is None:
         return None
-    if vlm_mask.device.type != "meta" and bool(vlm_mask.all()):
+    if vlm_mask.device.type != "meta" and not torch.compiler.is_compiling() and bool(vlm_mask.all()):
         return None
     return vlm_mask[:, None, None, :].to(torch.bool)

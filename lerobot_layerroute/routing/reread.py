@@ -8,19 +8,32 @@ At site ``s`` with sources ``I_s = {0, j_1, ..., j_k, cur}``:
 ``q_A`` is one learned vector per site shared by all tokens, so the weights are
 token-specific only through the sources. Scores and softmax run in float32.
 
-Inference (issue 23) keeps the sources in one preallocated float32 buffer
-(:class:`ActionMemory` with a ``capacity``) and folds RMSNorm's scale into the query once per
-observation, ``q' = q * w`` (``q^T (w * x_hat) = q'^T x_hat``), so a site scores and mixes all
-its sources in five operators (write the current state, one RMSNorm, one batched dot, the
-softmax, one batched mix), whatever their number, with the unbuffered path's formula.
+RMSNorm (weight ``w``, ``eps``, width ``D``) is never applied: its scale folds into the query
+and its normalisation into one division of the plain scores,
+
+    q_A^T (w * x / sqrt(mean(x^2) + eps)) = q''^T x / sqrt(||x||^2 + D eps),  q'' = sqrt(D) q_A * w,
+
+so a site computes one norm per source, one batched dot with ``q''`` and one division instead of
+normalising every source (RMSNorm is five operators in eager mode). Every path (``forward``,
+:meth:`ActionStateReread.read` with or without a buffer) uses this formula.
+
+Inference (issue 23) computes ``q''`` once per observation for every site
+(:func:`folded_queries`) and keeps the sources of a pass in one preallocated float32 buffer
+(:class:`ActionMemory` with a ``capacity``) whose extra last column holds the constant
+``sqrt(D eps)``: the norm of a buffer row is then ``sqrt(||x||^2 + D eps)`` itself. Each earlier
+state is written into the buffer once, when it is retained; the producer of the current state
+can write it into its slot directly (:meth:`ActionMemory.current_slot`). Per site a read is then
+five operators whatever the number of sources (one norm, one batched dot, one division, the
+softmax, one batched mix), plus a copy when the current state was not written into its slot and
+a cast when it is not float32.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -39,13 +52,13 @@ class ActionStateReread(nn.Module):
         if len(sources) == 0:
             raise ValueError("Action-State Reread needs at least one source state.")
         stacked = torch.stack(list(sources), dim=2)  # [B, T, I, D]
-        eta = self.norm(stacked.float()) @ self.query.float()  # [B, T, I]
+        eta = _scores(stacked.float(), self.folded_query(), self.norm.eps)  # [B, T, I]
         rho = torch.softmax(eta, dim=-1)
         a_hat = (stacked * rho.unsqueeze(-1).to(stacked.dtype)).sum(dim=2)
         return a_hat, rho
 
     def folded_query(self) -> Tensor:
-        """``q' = q * w`` [D] float32, the query of a buffered memory's read.
+        """``q'' = sqrt(D) * q * w`` [D] float32, the query every read scores the raw sources with.
 
         It depends on the parameters only: compute it once per observation (:func:`folded_queries`).
         """
@@ -54,15 +67,15 @@ class ActionStateReread(nn.Module):
     def read(
         self, memory: ActionMemory, current: Tensor, query: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Same as ``forward([*memory.states, current])``, reusing the memory's normalised states.
+        """Same as ``forward([*memory.states, current])``, reusing the memory's stacked states.
 
         A buffered memory (inference) is read with the folded ``query`` (:meth:`folded_query`,
-        computed here when not given); it must share this site's RMSNorm eps.
+        computed here when not given); it must share this site's RMSNorm eps: its buffer holds
+        the constant ``sqrt(D eps)``. An unbuffered memory always folds the query itself.
 
-        RMSNorm's scale folds into the query, ``q^T (w * x_hat) = (q * w)^T x_hat``, so each
-        earlier state is normalised once when it enters the memory, not at every site; the
-        earlier and the current sources are scored and mixed without being concatenated:
-        ``a^ = sum_{i < M} rho_i A_i + rho_cur * current``.
+        An unbuffered memory (training, autograd) holds each earlier state's norm, computed once
+        when it enters the memory, not at every site; the earlier and the current sources are
+        scored and mixed without being concatenated: ``a^ = sum_{i < M} rho_i A_i + rho_cur * current``.
         """
         if memory.buffered:
             if memory.eps != self.norm.eps:
@@ -72,45 +85,72 @@ class ActionStateReread(nn.Module):
             return memory.read(current, self.folded_query() if query is None else query)
         if memory.stacked is None:
             return self.forward([current])
-        query = self.query.float() * self.norm.weight.float()
-        eta = torch.cat(
-            [memory.normed @ query, (_rms_normalize(current, self.norm.eps) @ query).unsqueeze(-1)], dim=-1
-        )
-        rho = torch.softmax(eta, dim=-1)  # [B, T, M + 1]
-        weights = rho.to(current.dtype)
+        query = self.folded_query()  # from the parameters: the gradient reaches q and w
+        eps, width = self.norm.eps, current.shape[-1]
+        earlier_eta = (memory.stacked.float() @ query) / _hypot_eps(memory.norms, width, eps)
+        current_eta = _scores(current.float(), query, eps)
+        rho = torch.softmax(torch.cat([earlier_eta, current_eta.unsqueeze(-1)], dim=-1), dim=-1)
+        weights = rho.to(current.dtype)  # [B, T, M + 1]
         earlier = (weights[..., :-1, None] * memory.stacked).sum(dim=2)  # [B, T, D]
         return torch.addcmul(earlier, current, weights[..., -1:]), rho
 
 
-def _rms_normalize(x: Tensor, eps: float) -> Tensor:
-    """x / sqrt(mean(x^2) + eps) in float32 (one fused kernel)."""
-    return F.rms_norm(x.float(), (x.shape[-1],), eps=eps)
+def _hypot_eps(norms: Tensor, width: int, eps: float) -> Tensor:
+    """``sqrt(norms^2 + D eps)`` (one operator)."""
+    return torch.hypot(norms, norms.new_tensor(math.sqrt(width * eps)))
+
+
+def _scores(x: Tensor, query: Tensor, eps: float) -> Tensor:
+    """``eta = q''^T x / sqrt(||x||^2 + D eps)`` over the last dim of float32 ``x``."""
+    return (x @ query) / _hypot_eps(torch.linalg.vector_norm(x, dim=-1), x.shape[-1], eps)
 
 
 def folded_queries(rereads: Sequence[ActionStateReread]) -> Tensor:
-    """The folded queries ``q * w`` of several sites at once, [S, D] float32."""
+    """The folded queries ``q'' = sqrt(D) * q * w`` of several sites at once, [S, D] float32."""
     queries = torch.stack([r.query for r in rereads]).float()
-    return queries.mul_(torch.stack([r.norm.weight for r in rereads]).float())
+    weights = torch.stack([r.norm.weight for r in rereads]).float()
+    return queries.mul_(weights).mul_(math.sqrt(queries.shape[-1]))
+
+
+def _is_slot(x: Tensor, slot: Tensor) -> bool:
+    """Whether ``x`` is the buffer slot ``slot`` (same memory, shape, strides and dtype).
+
+    ``meta`` tensors have no addresses: there only the slot tensor itself counts.
+    """
+    if x is slot:
+        return True
+    if x.device.type == "meta" or x.device != slot.device:
+        return False
+    return (
+        x.data_ptr() == slot.data_ptr()
+        and x.shape == slot.shape
+        and x.stride() == slot.stride()
+        and x.dtype == slot.dtype
+    )
 
 
 class ActionMemory:
     """The earlier reread sources of one pass (initial + retained states), stacked once each.
 
-    ``append`` is called when a state is retained; every later site reads the stacked
-    states and their RMS-normalised copies without re-stacking or re-normalising them.
+    ``append`` is called when a state is retained; every later site reads the stacked states
+    and their norms ``||A_i||`` without re-stacking them or recomputing the norms.
 
     With ``capacity`` (the number of states the pass appends, inference only: the buffer is
     written in place, which autograd cannot differentiate) the states go into one
-    preallocated float32 buffer [B, T, capacity + 1, D] (the last slot is the current
-    state's), and nothing is concatenated per state.
+    preallocated float32 buffer [B, T, capacity + 1, D + 1]: the slot after the appended states
+    is the current state's (:meth:`current_slot`), the last column holds ``sqrt(D eps)`` so that a
+    row's norm is the RMSNorm denominator ``sqrt(||A_i||^2 + D eps)``, and nothing is
+    concatenated per state.
     """
 
     def __init__(self, eps: float = 1e-6, capacity: int | None = None) -> None:
         self.eps = eps
         self.capacity = capacity
         self._stacked: Tensor | None = None  # [B, T, M, D]
-        self._normed: Tensor | None = None  # [B, T, M, D] float32
-        self._buffer: Tensor | None = None  # [B, T, capacity + 1, D] float32 (buffered)
+        self._norms: Tensor | None = None  # [B, T, M] float32, ||A_i|| (unbuffered)
+        self._buffer: Tensor | None = None  # [B, T, capacity + 1, D + 1] float32 (buffered)
+        self._slot: Tensor | None = None  # the current state's slot [B, T, D] (buffered)
+        self._slot_dtype: torch.dtype | None = None
         self._length = 0
 
     @property
@@ -126,16 +166,16 @@ class ActionMemory:
     def stacked(self) -> Tensor | None:
         """The earlier states [B, T, M, D] (float32 views of the buffer when buffered)."""
         if self.buffered:
-            return None if self._length == 0 else self._buffer[:, :, : self._length]
+            return None if self._length == 0 else self._buffer[:, :, : self._length, :-1]
         return self._stacked
 
     @property
-    def normed(self) -> Tensor | None:
-        """Their RMS-normalised copies [B, T, M, D] float32."""
+    def norms(self) -> Tensor | None:
+        """Their norms ``||A_i||_2`` [B, T, M] float32 (computed here when buffered)."""
         if self.buffered:
             stacked = self.stacked
-            return None if stacked is None else _rms_normalize(stacked, self.eps)
-        return self._normed
+            return None if stacked is None else torch.linalg.vector_norm(stacked, dim=-1)
+        return self._norms
 
     def snapshot(self) -> ActionMemory:
         """A view of the memory as it is now (``append`` never mutates existing tensors).
@@ -149,41 +189,76 @@ class ActionMemory:
                 "A buffered ActionMemory (inference) has no snapshots; build one without capacity."
             )
         view = ActionMemory(self.eps)
-        view._stacked, view._normed = self._stacked, self._normed
+        view._stacked, view._norms = self._stacked, self._norms
         return view
 
     def append(self, state: Tensor) -> None:
         if self.buffered:
             self._append_buffered(state)
             return
-        new, normed = state.unsqueeze(2), _rms_normalize(state, self.eps).unsqueeze(2)
+        new, norm = state.unsqueeze(2), torch.linalg.vector_norm(state.float(), dim=-1, keepdim=True)
         if self._stacked is None:
-            self._stacked, self._normed = new, normed
+            self._stacked, self._norms = new, norm
         else:
             self._stacked = torch.cat([self._stacked, new], dim=2)
-            self._normed = torch.cat([self._normed, normed], dim=2)
+            self._norms = torch.cat([self._norms, norm], dim=2)
+
+    def _allocate(self, like: Tensor) -> None:
+        b, t, d = like.shape
+        self._buffer = torch.empty((b, t, self.capacity + 1, d + 1), device=like.device)
+        self._buffer[..., -1].fill_(math.sqrt(d * self.eps))
 
     def _append_buffered(self, state: Tensor) -> None:
         if self._buffer is None:
-            b, t, d = state.shape
-            self._buffer = torch.empty((b, t, self.capacity + 1, d), device=state.device)
+            self._allocate(state)
         if self._length >= self.capacity:
             raise ValueError(f"This ActionMemory holds {self.capacity} states; one more was appended.")
-        self._buffer[:, :, self._length].copy_(state)
+        self._buffer[:, :, self._length, :-1].copy_(state)
         self._length += 1
+        self._slot = None
+
+    def current_slot(self, like: Tensor) -> Tensor:
+        """The float32 view [B, T, D] of the buffer where the next read's current state goes.
+
+        A producer that writes the current state there (``torch.add(a, b, out=slot)``) spares
+        the read its copy; the read then returns ``a^`` in ``like``'s dtype. The slot moves on
+        with every ``append``. Buffered memories only.
+        """
+        if not self.buffered:
+            raise RuntimeError("Only a buffered ActionMemory (with a capacity) has a current slot.")
+        if self._buffer is None:
+            self._allocate(like)
+        if self._slot is None:
+            self._slot = self._buffer[:, :, self._length, :-1]
+        self._slot_dtype = like.dtype
+        return self._slot
 
     def read(self, current: Tensor, query: Tensor) -> tuple[Tensor, Tensor]:
-        """a^ [B, T, D] (``current``'s dtype) and rho [B, T, M + 1] from a buffered memory.
+        """a^ [B, T, D] and rho [B, T, M + 1] float32 from a buffered memory.
 
-        ``query`` is the site's folded query [D] (:func:`folded_queries`).
+        ``a^`` has ``current``'s dtype, or, when ``current`` is the slot, that of the ``like``
+        given to :meth:`current_slot`. Per site: one norm of the M + 1 buffer rows (their last
+        column makes it ``sqrt(||A_i||^2 + D eps)``), one batched dot with ``q''``, one in-place
+        division, the softmax and one batched mix; the earlier states were written once each.
+
+
+        ``query`` is the site's folded query ``q''`` [D] (:func:`folded_queries`). ``current`` is
+        copied into its slot unless it already is that slot (:meth:`current_slot`).
         """
         b, t, _ = current.shape
         if self._buffer is None:  # no earlier source: rho = 1 on the current state
             return current, torch.ones(b, t, 1, device=current.device)
-        m = self._length
-        self._buffer[:, :, m].copy_(current)
-        sources = self._buffer[:, :, : m + 1]  # [B, T, M + 1, D]
-        eta = _rms_normalize(sources, self.eps) @ query  # [B, T, M + 1], as the unbuffered read
+        slot = self.current_slot(current) if self._slot is None else self._slot
+        if _is_slot(current, slot):
+            dtype = self._slot_dtype
+        else:
+            dtype = current.dtype
+            slot.copy_(current)
+        sources = self._buffer[:, :, : self._length + 1]  # [B, T, M + 1, D + 1]
+        # [B T, M + 1, D] views (explicit bmm: matmul would copy the strided sources to fold them)
+        states = sources[..., :-1].flatten(0, 1)
+        eta = torch.bmm(states, query.view(1, -1, 1).expand(b * t, -1, 1)).view(b, t, -1)
+        eta = eta.div_(torch.linalg.vector_norm(sources, dim=-1))  # [B, T, M + 1]
         rho = torch.softmax(eta, dim=-1)
-        a_hat = (rho.unsqueeze(-2) @ sources).squeeze(-2)  # [B, T, D]
-        return a_hat.to(current.dtype), rho
+        a_hat = torch.bmm(rho.view(b * t, 1, -1), states).view(b, t, -1)  # [B, T, D]
+        return a_hat.to(dtype), rho

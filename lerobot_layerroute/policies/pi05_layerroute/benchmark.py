@@ -229,14 +229,14 @@ def memory_loss(model: PI05LayerRoutePytorch, inputs: dict[str, Any]) -> torch.T
 def memory_inference(model: PI05LayerRoutePytorch, inputs: dict[str, Any]) -> dict[str, list[torch.Tensor]]:
     """The per-observation inference caches of ``encode_context``, by kind (call under ``no_grad``)."""
     context = model.encode_context(inputs["images"], inputs["img_masks"], inputs["tokens"], inputs["masks"])
-    routing = context.routing
+    routing, attention = context.routing, context.attention
     plans = [t for plan in routing.plans.values() for t in (plan.alpha, plan.matrix, plan.offset)]
     return {
-        "kv_cache": [t for keys_values in context.kv for t in keys_values],
+        "kv_cache": [*attention.keys, *attention.values],  # prefix cache and the suffix's slots
         "vlm_bank": [*routing.bank.values(), *routing.pooled_bank.values()],
         "router_keys": [t for t in plans if t is not None],
         "adapter_kv": list(routing.projected.values()),
-        "masks": [t for t in (context.pad_masks, routing.adapter_mask) if t is not None],
+        "masks": [t for t in (context.pad_masks, routing.adapter_mask, attention.mask) if t is not None],
     }
 
 

@@ -12,8 +12,9 @@ Per expert layer ``l`` (zero-based), in execution order:
    result is the FFN input and the base of the second residual;
 4. the native FFN.
 
-The same functions serve the training path (prefix and suffix run jointly, layer by layer)
-and the inference path (prefix once into a KV cache, then suffix-only Euler steps).
+The same routing functions serve the training path (prefix and suffix run jointly, layer by
+layer, :func:`joint_routed_layer`) and the inference path (prefix once into a KV cache, then
+suffix-only Euler steps, :func:`~.suffix_pass.suffix_layer`).
 """
 
 from __future__ import annotations
@@ -100,7 +101,7 @@ class RouteState:
     plans: dict[int, RoutePlan] = field(default_factory=dict)
     projected: dict[int, Tensor] = field(default_factory=dict)
     adapter_mask: Tensor | None = None
-    #: Inference: every reread site's folded query [S, D_a + 1] (row = layer), computed once per
+    #: Inference: every reread site's folded query [S, D_a] (row = layer), computed once per
     #: observation; with it each denoising step keeps its reread sources in a preallocated buffer.
     reread_queries: Tensor | None = None
 
@@ -244,6 +245,13 @@ class PI05LayerRoute(nn.Module):
             state.recorder.record_rho(site.layer, rho)
         return a_hat
 
+    def current_slot(self, site: PI05RouteSite, like: Tensor, state: RouteState) -> Tensor | None:
+        """Where the inference path may write the site's post-attention state for its reread
+        (:meth:`ActionMemory.current_slot`, sparing the read a copy), or None."""
+        if site.reread is None or not state.action_memory.buffered:
+            return None
+        return state.action_memory.current_slot(like)
+
     def start_memory(self, state: RouteState, buffered: bool = False) -> None:
         """A fresh reread memory holding the pass's initial action state.
 
@@ -315,31 +323,3 @@ def joint_routed_layer(
     suffix_mid = _attention_out(expert_layer, att[:, t_p:], suffix, gate_s)
     suffix_mid = route.reread(site, suffix_mid, state)
     return _ffn_block(vlm_layer, prefix_mid, None), _ffn_block(expert_layer, suffix_mid, adarms_cond)
-
-
-def suffix_routed_layer(
-    suffix: Tensor,
-    prefix_keys: Tensor,
-    prefix_values: Tensor,
-    attention_mask: Tensor,
-    cos: Tensor,
-    sin: Tensor,
-    adarms_cond: Tensor,
-    expert_layer: nn.Module,
-    route: PI05LayerRoute,
-    site: PI05RouteSite,
-    state: RouteState,
-) -> Tensor:
-    """One expert layer of the inference path, reading the prefix KV cache (read-only)."""
-    suffix = route.adapt(site, suffix, state)
-    q, k, v, gate = _qkv(expert_layer, suffix, adarms_cond)
-    q, k = modeling_gemma.apply_rotary_pos_emb(q, k, cos, sin, unsqueeze_dim=1)
-    k = torch.cat([prefix_keys.to(k.dtype), k], dim=2)
-    v = torch.cat([prefix_values.to(v.dtype), v], dim=2)
-    att, _ = modeling_gemma.eager_attention_forward(
-        expert_layer.self_attn, q, k, v, attention_mask, expert_layer.self_attn.scaling
-    )
-    att = att.reshape(att.shape[0], att.shape[1], -1)
-    mid = _attention_out(expert_layer, att, suffix, gate)
-    mid = route.reread(site, mid, state)
-    return _ffn_block(expert_layer, mid, adarms_cond)

@@ -54,8 +54,17 @@ from lerobot_layerroute.policies.weight_loading import load_routed_state_dict
 from lerobot_layerroute.routing import RoutingRecorder
 
 from .configuration_pi05_layerroute import PI05LayerRouteConfig
-from .layerroute_pi05 import PI05LayerRoute, RouteState, joint_routed_layer, suffix_routed_layer
+from .layerroute_pi05 import PI05LayerRoute, RouteState, joint_routed_layer
 from .presets import PI05BackboneSpec
+from .suffix_pass import (
+    StepConditioning,
+    SuffixAttention,
+    ada_rms_norm,
+    euler_times,
+    prepare_suffix_attention,
+    step_conditionings,
+    suffix_layer,
+)
 
 
 @dataclass
@@ -63,7 +72,9 @@ class VLMContext:
     """One observation's prefix pass, shared by every Euler step of the inference path."""
 
     pad_masks: Tensor  # [B, T_v] valid prefix tokens
-    kv: list[tuple[Tensor, Tensor]]  # per VLM layer: the prefix keys and values (read-only)
+    #: Per expert layer, key/value buffers holding the prefix cache (and each step's suffix), the
+    #: suffix mask, rotary tables and layer weights (:func:`~.suffix_pass.prepare_suffix_attention`).
+    attention: SuffixAttention
     routing: RouteState  # the VLM bank the routers read, and the inference caches
 
 
@@ -183,9 +194,15 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
         return self.paligemma_with_expert.gemma_expert.model
 
     def _cast_like_backbone(self, *tensors: Tensor) -> list[Tensor]:
-        if self._language_model.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16:
+        if self._stream_dtype() == torch.bfloat16:
             return [t.to(torch.bfloat16) for t in tensors]
         return list(tensors)
+
+    def _stream_dtype(self) -> torch.dtype:
+        """The dtype of the prefix and suffix streams: bfloat16 where the backbone holds bf16 weights."""
+        if self._language_model.layers[0].self_attn.q_proj.weight.dtype == torch.bfloat16:
+            return torch.bfloat16
+        return torch.float32
 
     def _step_state(self, shared: RouteState, action_init: Tensor) -> RouteState:
         """A denoising step's state: the observation's bank and caches, a fresh action memory."""
@@ -304,39 +321,39 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
         bank = {h: out.hidden_states[h] for h in self.layerroute.needed_boundaries} if need_bank else {}
         cache = out.past_key_values
         kv = [(cache.layers[i].keys, cache.layers[i].values) for i in range(len(cache.layers))]
+        attention = prepare_suffix_attention(
+            self._expert_model, kv, prefix_pad_masks, self.config.chunk_size, self._stream_dtype()
+        )
         routing = RouteState(vlm_mask=prefix_pad_masks)
         self.layerroute.store_bank(bank, routing)
         if self.config.inference_cache:
             self.layerroute.prepare_inference(routing)
-        return VLMContext(pad_masks=prefix_pad_masks, kv=kv, routing=routing)
+        return VLMContext(pad_masks=prefix_pad_masks, attention=attention, routing=routing)
 
-    def denoise_step_routed(self, context: VLMContext, x_t: Tensor, timestep: Tensor) -> Tensor:
-        """v_t of one Euler step: expert-only pass against the (read-only) prefix cache."""
-        prefix_pad_masks = context.pad_masks
-        suffix_embs, suffix_pad_masks, suffix_att_masks, adarms_cond = self.embed_suffix(x_t, timestep)
-        (suffix_embs,) = self._cast_like_backbone(suffix_embs)
-        batch, suffix_len = suffix_pad_masks.shape
-        prefix_len = prefix_pad_masks.shape[1]
-        prefix_2d = prefix_pad_masks[:, None, :].expand(batch, suffix_len, prefix_len)
-        suffix_2d = make_att_2d_masks(suffix_pad_masks, suffix_att_masks)
-        att_4d = prepare_attention_masks_4d(torch.cat([prefix_2d, suffix_2d], dim=2))
-        position_ids = (
-            torch.sum(prefix_pad_masks, dim=-1)[:, None] + torch.cumsum(suffix_pad_masks, dim=1) - 1
-        )
+    def denoise_step_routed(
+        self,
+        context: VLMContext,
+        x_t: Tensor,
+        timestep: Tensor,
+        conditioning: StepConditioning | None = None,
+    ) -> Tensor:
+        """v_t of one Euler step: expert-only pass against the (read-only) prefix cache.
 
-        route = self.layerroute
-        state = self._step_state(context.routing, suffix_embs)
-        cos, sin = self._expert_model.rotary_emb(suffix_embs, position_ids)
-        suffix = suffix_embs
-        for index, (expert_layer, site) in enumerate(
-            zip(self._expert_model.layers, route.sites, strict=True)
-        ):
-            keys, values = context.kv[index]
-            suffix = suffix_routed_layer(
-                suffix, keys, values, att_4d, cos, sin, adarms_cond, expert_layer, route, site, state
-            )
+        ``conditioning`` is the step's time MLP and adaRMS modulations, from
+        :func:`~.suffix_pass.step_conditionings` for all steps at once; without it they are computed
+        from ``timestep`` [B] here.
+        """
+        if conditioning is None:
+            conditioning = step_conditionings(self, timestep[None], self._stream_dtype())[0]
+        (suffix,) = self._cast_like_backbone(self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype)))
+        route, attention = self.layerroute, context.attention
+        state = self._step_state(context.routing, suffix)
+        for index, site in enumerate(route.sites):
+            suffix = suffix_layer(suffix, index, attention, conditioning, route, site, state)
             route.retain(index, suffix, state)
-        return self._project_actions(suffix, adarms_cond)
+        suffix = ada_rms_norm(suffix, conditioning.final, attention.norm_eps_term)
+        suffix = suffix[:, -self.config.chunk_size :].to(dtype=self.action_out_proj.weight.dtype)
+        return self.action_out_proj(suffix).to(dtype=torch.float32)
 
     @torch.no_grad()
     def sample_actions(
@@ -361,8 +378,17 @@ class PI05LayerRoutePytorch(RoutedModel, PI05Pytorch):
         step = self.denoise_step_routed
         if self.config.compile_denoise_step and not self.config.compile_sampling:
             step = compiled_method(self, "denoise_step_routed", self.config.compile_mode)
+        conditionings = None
+        if not self._rtc_enabled():  # one velocity per step, at LeRobot's step times
+            times = torch.tensor(euler_times(num_steps), dtype=torch.float32, device=noise.device)
+            batched = times[:, None].expand(num_steps, noise.shape[0])
+            conditionings = iter(step_conditionings(self, batched, self._stream_dtype()))
+
+        def velocity(x_t: Tensor, t: Tensor) -> Tensor:
+            return step(context, x_t, t, None if conditionings is None else next(conditionings))
+
         return euler_integrate(
-            lambda x_t, t: step(context, x_t, t),
+            velocity,
             noise,
             num_steps,
             rtc_processor=self.rtc_processor,

@@ -165,14 +165,29 @@ class DiTBlock(nn.Module):
         self.ff = FeedForward(spec.width, dropout=spec.dropout)
 
     def attention_residual(
-        self, a: Tensor, temb: Tensor, context: Tensor | None = None, context_mask: Tensor | None = None
+        self,
+        a: Tensor,
+        temb: Tensor,
+        context: Tensor | None = None,
+        context_mask: Tensor | None = None,
+        out: Tensor | None = None,
     ) -> Tensor:
-        """Post-attention-residual state ``a + Attn(AdaLN(a) + PE, context)``."""
+        """Post-attention-residual state ``a + Attn(AdaLN(a) + PE, context)``.
+
+        ``out`` (inference): a tensor the sum is written into and returned, e.g. the current
+        state's slot of a buffered reread memory (``ActionMemory.current_slot``), which then
+        reads it without a copy.
+        """
         if self.cross and context is None:
             raise ValueError("A cross-attention block needs a VLM context.")
         h = self.norm1(a, temb)
         h = h + sinusoidal_positions(h.shape[1], h.shape[2], h.device).to(h.dtype)
-        return a + self.attn(h, context if self.cross else None, context_mask if self.cross else None)
+        attended = self.attn(h, context if self.cross else None, context_mask if self.cross else None)
+        if out is None:
+            return a + attended
+        if torch.compiler.is_compiling():  # Dynamo takes no strided out=; Inductor fuses the copy
+            return out.copy_(a + attended)
+        return torch.add(a, attended, out=out)
 
     def ffn_residual(self, h: Tensor) -> Tensor:
         return h + self.ff(self.norm3(h))

@@ -64,7 +64,7 @@ class VLMContext:
     #: Inference only: each cross block's route plan, and the mixture itself where alpha is fixed.
     plans: dict[int, RoutePlan] = field(default_factory=dict)
     mixtures: dict[int, Tensor] = field(default_factory=dict)
-    #: Inference: every block's folded reread query [num_blocks, D + 1], once per observation;
+    #: Inference: every block's folded reread query [num_blocks, D], once per observation;
     #: with it each denoising step keeps its reread sources in a preallocated buffer.
     reread_queries: Tensor | None = None
 
@@ -189,7 +189,9 @@ class StarVLALayerRoute(nn.Module):
                         recorder.record_alpha(b, alpha)
                 else:
                     z = context.states[self.static_layers[b]]
-            h = block.attention_residual(a, temb, z, context.mask)
+            # buffered inference: the residual sum is written straight into the reread's slot
+            slot = memory.current_slot(a) if memory.buffered and self.rereads is not None else None
+            h = block.attention_residual(a, temb, z, context.mask, out=slot)
             if self.rereads is not None:
                 # detached initial + retained states below b (appended in order), current h
                 h, rho = self.rereads[b].read(memory, h, None if queries is None else queries[b])
