@@ -1,6 +1,6 @@
 """Backbone-agnostic LayerRoute mechanism (plain PyTorch; imports nothing from LeRobot)."""
 
-from .adapter import CrossAttentionAdapter, attention_mask
+from .adapter import CrossAttentionAdapter, all_visible, attention_mask
 from .config import FORCED_GROUPS, QUERY_ROUTES, ROUTE_RULES, RoutingConfig
 from .layout import RereadSite, RouterSite, RoutingLayout
 from .memory import (
@@ -12,7 +12,7 @@ from .memory import (
 )
 from .pooling import masked_mean
 from .recorder import RoutingPass, RoutingRecorder
-from .reread import ActionMemory, ActionStateReread, folded_queries
+from .reread import ActionMemory, ActionStateReread, folded_queries, write_into
 from .router import LayerMixtureRouter, RoutePlan, forced_route_weights, mix_candidates
 
 __all__ = [
@@ -30,6 +30,7 @@ __all__ = [
     "RoutingLayout",
     "RoutingPass",
     "RoutingRecorder",
+    "all_visible",
     "attention_mask",
     "boundary_slot",
     "fixed_boundaries",
@@ -40,4 +41,5 @@ __all__ = [
     "online_causal_boundaries",
     "output_boundary",
     "reread_memory_layers",
+    "write_into",
 ]

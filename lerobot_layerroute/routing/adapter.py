@@ -86,11 +86,17 @@ def attention_mask(vlm_mask: Tensor | None) -> Tensor | None:
     """The SDPA mask [B, 1, 1, T_v] of valid VLM tokens, or None when every token is valid.
 
     Prepared once per observation; None lets attention skip masking altogether (same result).
-    On the ``meta`` device (FLOP counting) the mask cannot be inspected, and under
-    ``torch.compile`` inspecting it would break the graph: it is kept.
+    Where the mask cannot be read (:func:`all_visible`) it is kept.
     """
-    if vlm_mask is None:
-        return None
-    if vlm_mask.device.type != "meta" and not torch.compiler.is_compiling() and bool(vlm_mask.all()):
+    if vlm_mask is None or all_visible(vlm_mask):
         return None
     return vlm_mask[:, None, None, :].to(torch.bool)
+
+
+def all_visible(mask: Tensor) -> bool:
+    """Whether every position of an attention ``mask`` is visible, so attention may drop it.
+
+    False where it cannot be read: on ``meta`` (FLOP counting), and under ``torch.compile``
+    (reading it would break the graph).
+    """
+    return mask.device.type != "meta" and not torch.compiler.is_compiling() and bool(mask.all())

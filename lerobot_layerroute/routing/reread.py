@@ -31,7 +31,7 @@ a cast when it is not float32.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -112,21 +112,18 @@ def folded_queries(rereads: Sequence[ActionStateReread]) -> Tensor:
     return queries.mul_(weights).mul_(math.sqrt(queries.shape[-1]))
 
 
-def _is_slot(x: Tensor, slot: Tensor) -> bool:
-    """Whether ``x`` is the buffer slot ``slot`` (same memory, shape, strides and dtype).
+def write_into(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> Tensor:
+    """``op(*args)``, written into ``out`` when given (a buffer view such as
+    :meth:`ActionMemory.current_slot`) and returned.
 
-    ``meta`` tensors have no addresses: there only the slot tensor itself counts.
+    Eagerly ``op(*args, out=out)``; under ``torch.compile``, whose Dynamo takes no ``out=`` into a
+    strided view, ``out.copy_(op(*args))``, which Inductor fuses.
     """
-    if x is slot:
-        return True
-    if x.device.type == "meta" or x.device != slot.device:
-        return False
-    return (
-        x.data_ptr() == slot.data_ptr()
-        and x.shape == slot.shape
-        and x.stride() == slot.stride()
-        and x.dtype == slot.dtype
-    )
+    if out is None:
+        return op(*args)
+    if torch.compiler.is_compiling():
+        return out.copy_(op(*args))
+    return op(*args, out=out)
 
 
 class ActionMemory:
@@ -171,10 +168,8 @@ class ActionMemory:
 
     @property
     def norms(self) -> Tensor | None:
-        """Their norms ``||A_i||_2`` [B, T, M] float32 (computed here when buffered)."""
-        if self.buffered:
-            stacked = self.stacked
-            return None if stacked is None else torch.linalg.vector_norm(stacked, dim=-1)
+        """Their norms ``||A_i||_2`` [B, T, M] float32 (unbuffered: a buffered read takes the norms
+        of its buffer rows)."""
         return self._norms
 
     def snapshot(self) -> ActionMemory:
@@ -241,7 +236,6 @@ class ActionMemory:
         column makes it ``sqrt(||A_i||^2 + D eps)``), one batched dot with ``q''``, one in-place
         division, the softmax and one batched mix; the earlier states were written once each.
 
-
         ``query`` is the site's folded query ``q''`` [D] (:func:`folded_queries`). ``current`` is
         copied into its slot unless it already is that slot (:meth:`current_slot`).
         """
@@ -249,7 +243,7 @@ class ActionMemory:
         if self._buffer is None:  # no earlier source: rho = 1 on the current state
             return current, torch.ones(b, t, 1, device=current.device)
         slot = self.current_slot(current) if self._slot is None else self._slot
-        if _is_slot(current, slot):
+        if current is slot:  # the producer wrote it there (write_into)
             dtype = self._slot_dtype
         else:
             dtype = current.dtype

@@ -33,6 +33,8 @@ import torch.nn.functional as F
 from lerobot.policies.common.vla_utils import create_sinusoidal_pos_embedding, make_att_2d_masks
 from torch import Tensor, nn
 
+from lerobot_layerroute.routing import all_visible, write_into
+
 from .layerroute_pi05 import PI05LayerRoute, PI05RouteSite, RouteState
 
 
@@ -127,7 +129,7 @@ def prepare_suffix_attention(
     att[:, 0] = True
     prefix_2d = prefix_pad_masks[:, None, :].expand(batch, suffix_len, prefix_len)
     mask = torch.cat([prefix_2d, make_att_2d_masks(suffix_pad, att)], dim=2)[:, None]
-    if device.type != "meta" and not torch.compiler.is_compiling() and bool(mask.all()):
+    if all_visible(mask):
         mask = None
     positions = prefix_pad_masks.sum(dim=-1)[:, None] + torch.arange(suffix_len, device=device)
     cos, sin = expert.rotary_emb(torch.empty(0, device=device, dtype=dtype), positions)
@@ -217,22 +219,8 @@ def ada_rms_norm(x: Tensor, modulation: NormModulation, eps_term: Tensor) -> Ten
 
 def _rotary(x: Tensor, cos: Tensor, sin: Tensor, out: Tensor | None = None) -> Tensor:
     """``x cos + rotate_half(x) sin`` for ``x`` [B, T, H, d] (``sin`` carries rotate_half's sign),
-    written into ``out`` if given (compiled: copied there, see :func:`_gated_residual`)."""
-    rolled = torch.roll(x, x.shape[-1] // 2, dims=-1)
-    if out is not None and torch.compiler.is_compiling():
-        return out.copy_(torch.addcmul(x * cos, rolled, sin))
-    return torch.addcmul(x * cos, rolled, sin, out=out)
-
-
-def _gated_residual(x: Tensor, y: Tensor, gate: Tensor, out: Tensor | None = None) -> Tensor:
-    """LeRobot's gated residual ``x + y gate`` as one ``addcmul``, written into ``out`` if given
-    (the reread's current slot). Dynamo takes no ``out=`` into a strided view: compiled, the
-    result is copied there (and fused by Inductor)."""
-    if out is None:
-        return torch.addcmul(x, y, gate)
-    if torch.compiler.is_compiling():
-        return out.copy_(torch.addcmul(x, y, gate))
-    return torch.addcmul(x, y, gate, out=out)
+    written into ``out`` if given (:func:`~lerobot_layerroute.routing.write_into`)."""
+    return write_into(out, torch.addcmul, x * cos, torch.roll(x, x.shape[-1] // 2, dims=-1), sin)
 
 
 def suffix_layer(
@@ -264,7 +252,7 @@ def suffix_layer(
     )
     att = att.transpose(1, 2).reshape(batch, length, -1).to(weights.o.dtype)
     slot = route.current_slot(site, suffix, state)
-    mid = _gated_residual(suffix, F.linear(att, weights.o), pre.gate, out=slot)
+    mid = write_into(slot, torch.addcmul, suffix, F.linear(att, weights.o), pre.gate)  # x + y gate
     mid = route.reread(site, mid, state)
     h = ada_rms_norm(mid, post, attention.norm_eps_term)
     if weights.up.dtype == torch.bfloat16:

@@ -19,6 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_layerroute.routing import write_into
+
 from .presets import StarVLABackboneSpec
 
 
@@ -183,11 +185,7 @@ class DiTBlock(nn.Module):
         h = self.norm1(a, temb)
         h = h + sinusoidal_positions(h.shape[1], h.shape[2], h.device).to(h.dtype)
         attended = self.attn(h, context if self.cross else None, context_mask if self.cross else None)
-        if out is None:
-            return a + attended
-        if torch.compiler.is_compiling():  # Dynamo takes no strided out=; Inductor fuses the copy
-            return out.copy_(a + attended)
-        return torch.add(a, attended, out=out)
+        return write_into(out, torch.add, a, attended)
 
     def ffn_residual(self, h: Tensor) -> Tensor:
         return h + self.ff(self.norm3(h))
