@@ -70,3 +70,24 @@ def test_attention_output_takes_the_fused_kernels_layout():
     with OpCounterMode() as mode:
         F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(1, 6, 8)
     assert mode.counts == {"scaled_dot_product_attention": 1, "clone": 1}
+
+
+def test_flop_count_includes_matrix_vector_products():
+    """``FlopCounterMode`` alone skips ``mv``/``addmv`` (the reread scores with ``mv``):
+    ``bench flops`` counts them, ``2 n m`` each, next to the products it counts already."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from lerobot_layerroute.bench.flops import MATRIX_VECTOR_FLOPS
+
+    a, v, b = (torch.randn(*s, device="meta") for s in ((6, 4), (4,), (4, 3)))
+    plain, counted = (
+        FlopCounterMode(display=False),
+        FlopCounterMode(display=False, custom_mapping=MATRIX_VECTOR_FLOPS),
+    )
+    for mode in (plain, counted):
+        with mode:
+            torch.mv(a, v)
+            torch.addmv(torch.randn(6, device="meta"), a, v)
+            a @ b
+    assert plain.get_total_flops() == 2 * 6 * 4 * 3
+    assert counted.get_total_flops() == 2 * 6 * 4 * 3 + 2 * (2 * 6 * 4)

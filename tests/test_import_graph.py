@@ -1,7 +1,8 @@
 """Imports run one way: routing <- policies <- tools, and the generic trainer knows no LayerRoute.
 
-Each package is imported in a fresh interpreter; the test lists the project modules (and
-LeRobot) that came with it. The module graph is also read from the source (issue 22, must
+Each package is imported in a fresh interpreter of its own (one per package, all of them
+started at once by a module fixture, so they run side by side); the tests list the project
+modules (and LeRobot) that came with it. The module graph is also read from the source (issue 22, must
 show): every ``import`` / ``from`` statement anywhere in a module (lazy imports inside
 functions and ``TYPE_CHECKING`` blocks included) is an edge, relative imports resolved and a
 package's ``__init__`` a module of its own; the graph has no cycle. No module outside
@@ -26,15 +27,52 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1] / PROJECT
 BATCH_CONTRACT = f"{PROJECT}.batch_contract"
 
 
-def _modules_after_import(module: str) -> set[str]:
-    code = (
-        f"import json, sys; import {module}; "
-        "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('lerobot', 'lerobot_layerroute'))))"
-    )
-    out = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=300
-    )
-    return set(json.loads(out.stdout.strip().splitlines()[-1]))
+#: Every package a test below imports in a fresh interpreter.
+IMPORTED = tuple(f"{PROJECT}.{name}" for name in ("routing", "diagnostics", "training", "envs", "policies"))
+
+
+class FreshImports:
+    """One fresh interpreter per package of :data:`IMPORTED`, all started at once (their output
+    in files under ``directory``); :meth:`get` waits for one and gives the ``lerobot`` / project
+    modules loaded after importing it."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.results: dict[str, set[str]] = {}
+        for module in IMPORTED:
+            code = (
+                f"import json, sys; import {module}; "
+                "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('lerobot', 'lerobot_layerroute'))))"
+            )
+            with open(directory / f"{module}.out", "w") as out, open(directory / f"{module}.err", "w") as err:
+                self.procs[module] = subprocess.Popen([sys.executable, "-c", code], stdout=out, stderr=err)
+
+    def get(self, module: str) -> set[str]:
+        if module not in self.results:
+            proc = self.procs[module]
+            proc.wait(timeout=300)
+            stdout = (self.directory / f"{module}.out").read_text()
+            if proc.returncode != 0:
+                stderr = (self.directory / f"{module}.err").read_text()
+                raise subprocess.CalledProcessError(proc.returncode, proc.args, stdout, stderr)
+            self.results[module] = set(json.loads(stdout.strip().splitlines()[-1]))
+        return self.results[module]
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture(scope="module")
+def fresh_imports(tmp_path_factory) -> Iterator[FreshImports]:
+    imports = FreshImports(tmp_path_factory.mktemp("fresh_imports"))
+    try:
+        yield imports
+    finally:
+        imports.close()
 
 
 def _project_packages(modules: set[str]) -> set[str]:
@@ -52,18 +90,18 @@ def _project_packages(modules: set[str]) -> set[str]:
         ("lerobot_layerroute.envs", {"envs", "policies", "routing", "batch_contract"}),
     ],
 )
-def test_package_pulls_in_only_what_it_builds_on(module, allowed):
-    modules = _modules_after_import(module)
+def test_package_pulls_in_only_what_it_builds_on(fresh_imports, module, allowed):
+    modules = fresh_imports.get(module)
     assert _project_packages(modules) <= allowed, sorted(m for m in modules if m.startswith(PROJECT + "."))
 
 
 @pytest.mark.parametrize("module", ["lerobot_layerroute.routing", "lerobot_layerroute.diagnostics"])
-def test_core_packages_need_no_lerobot(module):
-    assert not {m for m in _modules_after_import(module) if m.split(".")[0] == "lerobot"}
+def test_core_packages_need_no_lerobot(fresh_imports, module):
+    assert not {m for m in fresh_imports.get(module) if m.split(".")[0] == "lerobot"}
 
 
-def test_policies_build_on_routing_only():
-    packages = _project_packages(_modules_after_import("lerobot_layerroute.policies"))
+def test_policies_build_on_routing_only(fresh_imports):
+    packages = _project_packages(fresh_imports.get("lerobot_layerroute.policies"))
     assert packages <= {"policies", "routing", "batch_contract"}, packages
 
 

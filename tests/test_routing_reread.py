@@ -300,7 +300,7 @@ def test_buffered_read_operator_count_does_not_grow_with_the_sources(written):
     from lerobot_layerroute.routing import ActionMemory
 
     width = 64
-    with torch.device("meta"):
+    with torch.device("meta"), torch.no_grad():  # a buffered memory serves inference
         reread = ActionStateReread(width)
         query = reread.folded_query()
         counts = {}

@@ -485,6 +485,31 @@ def test_route_plan_gives_the_reference_alpha(route):
     assert (plan.alpha is None) == (route in ("current", "initial"))
 
 
+@pytest.mark.parametrize("route", ROUTE_RULES)
+def test_plans_of_several_sites_at_once_give_each_sites_reference_alpha(route):
+    """Issue 23: plan_routes folds every site's keys in batched products (query rules) or falls
+    back to each site's own plan; either way each site gets the alpha of its own equations."""
+    from lerobot_layerroute.routing import plan_routes
+
+    routers = [randomise(build(route, randomised=False), seed=1 + s) for s in range(3)]
+    if routers[0].uses_query:
+        with torch.no_grad():
+            for r in routers:
+                r.norm_a.bias.normal_()
+                r.norm_v.bias.normal_()
+    action, a_init, cands = make_inputs()
+    with torch.no_grad():
+        pooled = torch.stack([ref_pool(v, None) for v in cands], dim=1)
+        plans = plan_routes(routers, B, action.device, pooled)
+        alphas = [plan.weights(action, a_init) for plan in plans]
+        references = [expected_alpha(r, action, a_init, cands) for r in routers]
+    assert len(plans) == len(routers)
+    for alpha, reference in zip(alphas, references, strict=True):
+        torch.testing.assert_close(alpha, reference, atol=ATOL, rtol=0)
+    if route in ("current", "initial"):  # the sites really route differently
+        assert (alphas[0] - alphas[1]).abs().max() > 1e-3
+
+
 def test_route_plan_follows_the_action_state():
     router = build("current")
     action, a_init, cands = make_inputs()

@@ -3,6 +3,8 @@
 A module fixture starts ``lerobot-layerroute-serve --seed`` as a subprocess on an untrained
 tiny ``pi05_layerroute`` FetchReach checkpoint. After every bad frame the process
 must still run and answer a good observation with exactly the actions it gave before.
+The default run fuzzes the first 400 frames of the seeded sequence (every kind of bad frame
+many times); ``make test-all`` (``slow``) fuzzes all 2000.
 """
 
 from __future__ import annotations
@@ -17,7 +19,9 @@ from serving_utils import ServerProcess
 from lerobot_layerroute.serving import msgpack_numpy
 
 CAMERA = "observation.images.external_camera_0"
-FUZZ_FRAMES = 2000
+#: Frames of the seeded fuzz sequence: the first 400 in the default run, all 2000 in ``slow``.
+FUZZ_FRAMES = 400
+FUZZ_FRAMES_SLOW = 2000
 
 pytestmark = pytest.mark.timeout(900)
 
@@ -271,13 +275,18 @@ def _fuzz_frames(good_frame: bytes, count: int, seed: int):
             yield kind, "text frame " + "é" * int(rng.integers(0, 50))
 
 
-def test_seeded_fuzzing_never_changes_the_answer(server, good):
+@pytest.mark.parametrize(
+    "frames",
+    [FUZZ_FRAMES, pytest.param(FUZZ_FRAMES_SLOW, marks=pytest.mark.slow)],
+    ids=lambda n: f"{n}frames",
+)
+def test_seeded_fuzzing_never_changes_the_answer(server, good, frames):
     connection = Connection(server.wait(0))
     good_frame = msgpack_numpy.packb(good)
     reference = _actions(connection.send(good_frame))
     refused = 0
     try:
-        for i, (kind, frame) in enumerate(_fuzz_frames(good_frame, FUZZ_FRAMES, seed=0)):
+        for i, (kind, frame) in enumerate(_fuzz_frames(good_frame, frames, seed=0)):
             reply = connection.send(frame)
             if kind != 2:  # every frame but a byte-flipped good one is refused with an error frame
                 assert isinstance(reply, str) and reply.startswith("MalformedObservationError: "), (i, reply)
@@ -288,4 +297,4 @@ def test_seeded_fuzzing_never_changes_the_answer(server, good):
             )
     finally:
         connection.close()
-    assert refused > 0.8 * FUZZ_FRAMES
+    assert refused > 0.8 * frames

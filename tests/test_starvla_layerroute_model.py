@@ -298,3 +298,15 @@ def test_compiled_sampling_gives_the_eager_actions(tiny_qwen_vl_dir):
     compiled = policy.predict_action_chunk(make_batch(), noise=noise)
     assert (type(policy.model), "integrate", policy.config.compile_mode) in common._COMPILED
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
+
+
+def test_eval_and_train_reach_every_module_after_a_submodule_changed_mode(tiny_qwen_vl_dir):
+    """``train``/``eval`` skip their walk only where every module already is in that mode."""
+    policy = tiny_policy(tiny_qwen_vl_dir)
+    assert policy.eval() is policy and not any(m.training for m in policy.modules())
+    policy.model.head.blocks[1].train()  # one submodule back in training mode
+    policy.eval()
+    assert not any(m.training for m in policy.modules())
+    policy.model.layerroute.eval()
+    policy.train()
+    assert all(m.training for m in policy.modules())

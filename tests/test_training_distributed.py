@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from training_utils import tiny_train_args
+from training_utils import BackgroundRun, free_ports, tiny_train_args
 
 REPO = Path(__file__).resolve().parents[1]
 RECIPES = REPO / "recipes" / "accelerate"
@@ -118,32 +118,60 @@ def _args(
     return tiny_train_args(tokenizer_dir, dataset, output_dir, steps=steps, save_freq=save_freq, extra=extra)
 
 
+class Launch:
+    """The probe driver under ``accelerate launch`` on its own port, started now; :meth:`records`
+    waits for it and gives every rank's probe record, by rank."""
+
+    def __init__(self, tmp: Path, name: str, recipe: Path, args: list[str], port: int) -> None:
+        self.name, self.port = name, port
+        self.probe_dir = tmp / f"probe_{name}"
+        self.probe_dir.mkdir()
+        driver = tmp / "probe_driver.py"
+        driver.write_text(PROBE)
+        cmd = [str(ACCELERATE), "launch", "--config_file", str(recipe), f"--main_process_port={port}"]
+        self.run = BackgroundRun([*cmd, str(driver), *args], tmp / f"{name}.log", _env(self.probe_dir))
+
+    def records(self) -> list[dict]:
+        returncode, output = self.run.finish(LAUNCH_TIMEOUT_S)
+        assert returncode == 0, f"{self.name} failed ({returncode}):\n{output[-6000:]}"
+        records = [json.loads(p.read_text()) for p in sorted(self.probe_dir.glob("rank*.json"))]
+        assert len(records) == 2, f"expected one probe file per rank, got {len(records)}"
+        return records
+
+
 def launch(tmp: Path, name: str, recipe: Path, args: list[str]) -> list[dict]:
-    probe_dir = tmp / f"probe_{name}"
-    probe_dir.mkdir()
-    driver = tmp / "probe_driver.py"
-    driver.write_text(PROBE)
-    cmd = [str(ACCELERATE), "launch", "--config_file", str(recipe), str(driver), *args]
-    proc = subprocess.run(
-        cmd, cwd=REPO, env=_env(probe_dir), capture_output=True, text=True, timeout=LAUNCH_TIMEOUT_S
-    )
-    (tmp / f"{name}.log").write_text(proc.stdout + proc.stderr)
-    assert proc.returncode == 0, f"{name} failed ({proc.returncode}):\n{(proc.stdout + proc.stderr)[-6000:]}"
-    records = [json.loads(p.read_text()) for p in sorted(probe_dir.glob("rank*.json"))]
-    assert len(records) == 2, f"expected one probe file per rank, got {len(records)}"
-    return records
+    return Launch(tmp, name, recipe, args, *free_ports(1)).records()
 
 
 @pytest.fixture(scope="module")
-def ddp_runs(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset):
+def zero2_launch(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset) -> Iterator[tuple[Path, Launch]]:
+    """The ZeRO-2 run of :func:`zero2_run`, started as soon as one of the module's runs is needed:
+    it runs beside the two DDP launches (one free port each)."""
+    tmp = tmp_path_factory.mktemp("zero2")
+    recipe = RECIPES / "cpu_zero2_2proc.yaml"
+    args = _args(tiny_tokenizer_dir, synthetic_dataset, tmp / "out", recipe, 3, 3)
+    started = Launch(tmp, "zero2", recipe, args, *free_ports(1))
+    try:
+        yield tmp, started
+    finally:
+        started.run.stop()
+
+
+@pytest.fixture(scope="module")
+def ddp_runs(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset, zero2_launch):
+    """Two identical DDP launches, side by side (and beside the ZeRO-2 run)."""
     tmp = tmp_path_factory.mktemp("ddp")
     recipe = RECIPES / "cpu_ddp_2proc.yaml"
-    first = launch(
-        tmp, "ddp1", recipe, _args(tiny_tokenizer_dir, synthetic_dataset, tmp / "out1", recipe, 6, 6)
-    )
-    again = launch(
-        tmp, "ddp2", recipe, _args(tiny_tokenizer_dir, synthetic_dataset, tmp / "out2", recipe, 6, 6)
-    )
+    ports = free_ports(2, avoid=[zero2_launch[1].port])
+    launches = [
+        Launch(tmp, name, recipe, _args(tiny_tokenizer_dir, synthetic_dataset, tmp / out, recipe, 6, 6), port)
+        for name, out, port in (("ddp1", "out1", ports[0]), ("ddp2", "out2", ports[1]))
+    ]
+    try:
+        first, again = (started.records() for started in launches)
+    finally:
+        for started in launches:
+            started.run.stop()
     return tmp, first, again
 
 
@@ -196,13 +224,9 @@ def test_ddp_rerun_reproduces_the_losses_and_the_noise(ddp_runs):
 
 
 @pytest.fixture(scope="module")
-def zero2_run(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset):
-    tmp = tmp_path_factory.mktemp("zero2")
-    recipe = RECIPES / "cpu_zero2_2proc.yaml"
-    ranks = launch(
-        tmp, "zero2", recipe, _args(tiny_tokenizer_dir, synthetic_dataset, tmp / "out", recipe, 3, 3)
-    )
-    return tmp, ranks
+def zero2_run(zero2_launch):
+    tmp, started = zero2_launch
+    return tmp, started.records()
 
 
 def test_deepspeed_zero2_engages_through_accelerate_on_two_cpu_ranks(zero2_run):

@@ -3,7 +3,10 @@
 Each script's exact command is read back from bash (``LAYERROUTE_PRINT_CMD=1``) and its
 arguments resolved in-process with the CLI's ``--dry-run``; one script also runs its dry
 run end to end as a subprocess. The 8-GPU world sizes come from the recipes, so no GPU is
-needed.
+needed. The dry run's full-size memory plan (about 30 s per policy type; no check here reads
+it, and a failed plan is only a warning) is left out of the default cases: the ``slow`` ones
+plan it for each policy type and check it is reported (``test_training_memory_dry_run``
+checks the plans themselves).
 """
 
 from __future__ import annotations
@@ -62,7 +65,27 @@ def test_one_script_per_paper_run():
 @pytest.mark.parametrize(
     ("benchmark", "policy", "seed"), SCRIPTS, ids=[f"{b}-{p}-{s}" for b, p, s in SCRIPTS]
 )
-def test_script_dry_run_resolves(benchmark, policy, seed, tmp_path, capsys):
+def test_script_dry_run_resolves(benchmark, policy, seed, tmp_path, capsys, monkeypatch):
+    """The paper's numbers; the dry run plans no memory here (see the module docstring)."""
+    import lerobot_layerroute.train
+
+    monkeypatch.setattr(lerobot_layerroute.train, "plan_memory", lambda cfg, plan: None)
+    report = _check_dry_run(benchmark, policy, seed, tmp_path, capsys)
+    assert report["memory"] is None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", POLICIES)
+def test_script_dry_run_resolves_with_the_full_size_memory_plan(policy, tmp_path, capsys):
+    report = _check_dry_run("libero", policy, 7, tmp_path, capsys)
+    planned = report["memory"]["planned"]
+    assert planned["strategy"] == ("ddp" if policy == "pi05" else "zero2") and planned["preset"] == "full"
+    assert (planned["world_size"], planned["micro_batch"]) == (8, 32)
+    assert 0 < planned["peak_bytes"] <= planned["required_device_bytes"]
+
+
+def _check_dry_run(benchmark: str, policy: str, seed: int, tmp_path: Path, capsys) -> dict:
+    """Check ``benchmark``'s paper-run script of ``policy`` and ``seed``; its dry-run report."""
     policy_type = f"{policy}_layerroute"
     if not _registered(policy_type):
         pytest.skip(f"policy type {policy_type} is not registered in this checkout yet")
@@ -121,6 +144,7 @@ def test_script_dry_run_resolves(benchmark, policy, seed, tmp_path, capsys):
         # the 80 GB fit (issue 23): DDP's buckets hold the gradients, AdamW runs fused
         trainer = cfg["trainer"]
         assert trainer["ddp_gradient_as_bucket_view"] is True and trainer["adamw_implementation"] == "fused"
+    return report
 
 
 def test_overrides_reach_the_command(tmp_path):

@@ -1,8 +1,9 @@
 """Single-process runs of the trainer on the tiny pi05_layerroute (CPU, offline, in-process).
 
 One module fixture trains the same 6-step configuration several ways (about 30 s in all):
-twice with seed 7, once with seed 8 (with wandb offline), and once stopped after step 3 and
-resumed. Losses are compared bit for bit.
+with seed 7, with seed 8 (with wandb offline), and once stopped after step 3 and resumed;
+a second fixture trains seed 7 again for the (``slow``) rerun check. Losses are compared bit
+for bit.
 """
 
 from __future__ import annotations
@@ -49,7 +50,6 @@ def read_jsonl(path: Path) -> list[dict]:
 class Runs:
     a: Trainer
     a_losses: dict[int, float]
-    b_losses: dict[int, float]
     c_losses: dict[int, float]
     c_dir: Path
     stopped_losses: dict[int, float]
@@ -61,7 +61,6 @@ class Runs:
 def runs(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset) -> Runs:
     tmp = tmp_path_factory.mktemp("trainer_runs")
     a, a_losses = fit(tiny_args(tiny_tokenizer_dir, synthetic_dataset, tmp / "a"))
-    _, b_losses = fit(tiny_args(tiny_tokenizer_dir, synthetic_dataset, tmp / "b"))
     wandb = ["--wandb.enable=true", "--wandb.mode=offline", "--wandb.project=layerroute-tests"]
     _, c_losses = fit(tiny_args(tiny_tokenizer_dir, synthetic_dataset, tmp / "c", seed=8, extra=wandb))
     stopped, stopped_losses = fit(
@@ -69,13 +68,22 @@ def runs(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset) -> Runs:
     )
     assert stopped.step == 3
     resumed, resumed_losses = fit(["--resume=true", f"--output_dir={tmp / 'd'}"])
-    return Runs(a, a_losses, b_losses, c_losses, tmp / "c", stopped_losses, resumed, resumed_losses)
+    return Runs(a, a_losses, c_losses, tmp / "c", stopped_losses, resumed, resumed_losses)
+
+
+@pytest.fixture(scope="module")
+def b_losses(tmp_path_factory, tiny_tokenizer_dir, synthetic_dataset) -> dict[int, float]:
+    """Run ``a`` again (seed 7): only the slow rerun check below needs it."""
+    _, losses = fit(
+        tiny_args(tiny_tokenizer_dir, synthetic_dataset, tmp_path_factory.mktemp("trainer_b") / "b")
+    )
+    return losses
 
 
 @pytest.mark.slow
-def test_same_seed_gives_bit_identical_losses_and_another_seed_differs(runs):
+def test_same_seed_gives_bit_identical_losses_and_another_seed_differs(runs, b_losses):
     assert sorted(runs.a_losses) == list(range(1, STEPS + 1))
-    assert runs.a_losses == runs.b_losses  # exact float equality, every step
+    assert runs.a_losses == b_losses  # exact float equality, every step
     assert all(runs.a_losses[s] != runs.c_losses[s] for s in runs.a_losses)
     logged = {r["step"]: r["loss"] for r in read_jsonl(Path(runs.a.cfg.output_dir) / "metrics.jsonl")}
     assert logged == runs.a_losses  # the JSONL carries the exact values

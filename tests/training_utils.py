@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import socket
 import subprocess
 import sys
 from collections.abc import Sequence
@@ -107,3 +109,55 @@ def logged_losses(output_dir: Path) -> list[float]:
     """The loss of every logged step of a run (its ``metrics.jsonl``), in order."""
     lines = (output_dir / "metrics.jsonl").read_text().splitlines()
     return [json.loads(line)["loss"] for line in lines]
+
+
+def free_ports(n: int, avoid: Sequence[int] = ()) -> list[int]:
+    """``n`` distinct free TCP ports of this host, none in ``avoid`` (ports handed out earlier):
+    one ``--main_process_port`` per launch, so launches can run side by side (the recipes leave
+    Accelerate's default, 29500)."""
+    held: list[socket.socket] = []  # all bound until every port is chosen: no port twice
+    ports: list[int] = []
+    try:
+        while len(ports) < n:
+            held.append(socket.socket())
+            held[-1].bind(("127.0.0.1", 0))
+            if (port := held[-1].getsockname()[1]) not in avoid:
+                ports.append(port)
+        return ports
+    finally:
+        for s in held:
+            s.close()
+
+
+class BackgroundRun:
+    """``cmd`` started now, in the background (its stdout and stderr in files beside ``log``):
+    :meth:`finish` waits for it, writes stdout then stderr to ``log`` (what ``subprocess.run``
+    would have captured) and returns ``(returncode, output)``; :meth:`stop` ends it if it runs."""
+
+    def __init__(self, cmd: Sequence[str], log: Path, env: dict[str, str]) -> None:
+        self.cmd = list(cmd)
+        self.log = log
+        self._streams = log.with_name(log.name + ".stdout"), log.with_name(log.name + ".stderr")
+        with open(self._streams[0], "w") as out, open(self._streams[1], "w") as err:
+            self.proc = subprocess.Popen(self.cmd, cwd=REPO, env=env, stdout=out, stderr=err)
+        self.output: str | None = None
+
+    def finish(self, timeout: float) -> tuple[int, str]:
+        if self.output is None:
+            try:
+                self.proc.wait(timeout=timeout)
+            finally:
+                self.stop()
+            self.output = "".join(path.read_text() for path in self._streams)
+            self.log.write_text(self.output)
+        return self.proc.returncode, self.output
+
+    def stop(self) -> None:
+        """SIGTERM (the launcher's agent then ends its ranks), SIGKILL after 30 s."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()

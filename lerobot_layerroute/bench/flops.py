@@ -1,7 +1,8 @@
 """FLOPs and operator counts of one inference and one training step, on the ``meta`` device.
 
 ``torch.utils.flop_counter.FlopCounterMode`` counts the matmul/attention FLOPs of the
-real forward code on meta tensors (no weights allocated), so the figures are
+real forward code on meta tensors (no weights allocated), with the matrix-vector products
+(``mv``, ``addmv``) it leaves out added (:data:`MATRIX_VECTOR_FLOPS`), so the figures are
 machine-independent and cheap enough for CI. The same runs count the kernel-launching
 operators (:class:`~lerobot_layerroute.bench.op_count.OpCounterMode`), a proxy for
 latency at batch 1, where each small kernel costs a launch. Each policy's workload (its
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from .op_count import OpCounterMode
@@ -30,9 +32,24 @@ class FlopCount:
     train_step_ops: int
 
 
+def _mv_flops(matrix_shape, vector_shape, *args, **kwargs) -> int:
+    """``2 n m`` for a [n, m] matrix times an [m] vector."""
+    n, m = matrix_shape
+    return 2 * n * m
+
+
+def _addmv_flops(self_shape, matrix_shape, vector_shape, *args, **kwargs) -> int:
+    return _mv_flops(matrix_shape, vector_shape)
+
+
+#: Products ``FlopCounterMode`` does not count by itself (the reread scores with ``mv``).
+MATRIX_VECTOR_FLOPS = {torch.ops.aten.mv: _mv_flops, torch.ops.aten.addmv: _addmv_flops}
+
+
 def _count(fn) -> tuple[int, int]:
     """(FLOPs, kernel-launching operators) of one call of ``fn``."""
-    flops, ops = FlopCounterMode(display=False), OpCounterMode()
+    flops = FlopCounterMode(display=False, custom_mapping=MATRIX_VECTOR_FLOPS)
+    ops = OpCounterMode()
     with flops, ops:
         fn()
     return flops.get_total_flops(), ops.total

@@ -98,6 +98,16 @@ class LayerRoutePolicy(ActionFeatureCheck):
         if type(saved) is type(self.config):
             self.checkpoint_output_features = dict(saved.output_features)
 
+    def train(self, mode: bool = True):
+        """``nn.Module.train``, skipped where every module already is in ``mode``.
+
+        LeRobot's inference entry points call ``self.eval()`` on every chunk; setting the flag on
+        each of a VLA's few hundred modules costs about four times what reading them does.
+        """
+        if all(m.training == mode for m in self.modules()):
+            return self
+        return super().train(mode)
+
     @contextlib.contextmanager
     def record_routing(self) -> Iterator[RoutingRecorder]:
         recorder = RoutingRecorder()

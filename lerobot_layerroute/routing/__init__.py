@@ -13,7 +13,14 @@ from .memory import (
 from .pooling import masked_mean
 from .recorder import RoutingPass, RoutingRecorder
 from .reread import ActionMemory, ActionStateReread, folded_queries, write_into
-from .router import LayerMixtureRouter, RoutePlan, forced_route_weights, mix_candidates
+from .router import (
+    LayerMixtureRouter,
+    RoutePlan,
+    StackedCandidates,
+    forced_route_weights,
+    mix_candidates,
+    plan_routes,
+)
 
 __all__ = [
     "FORCED_GROUPS",
@@ -30,6 +37,7 @@ __all__ = [
     "RoutingLayout",
     "RoutingPass",
     "RoutingRecorder",
+    "StackedCandidates",
     "all_visible",
     "attention_mask",
     "boundary_slot",
@@ -40,6 +48,7 @@ __all__ = [
     "mix_candidates",
     "online_causal_boundaries",
     "output_boundary",
+    "plan_routes",
     "reread_memory_layers",
     "write_into",
 ]

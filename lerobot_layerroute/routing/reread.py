@@ -23,9 +23,10 @@ Inference (issue 23) computes ``q''`` once per observation for every site
 ``sqrt(D eps)``: the norm of a buffer row is then ``sqrt(||x||^2 + D eps)`` itself. Each earlier
 state is written into the buffer once, when it is retained; the producer of the current state
 can write it into its slot directly (:meth:`ActionMemory.current_slot`). Per site a read is then
-five operators whatever the number of sources (one norm, one batched dot, one division, the
-softmax, one batched mix), plus a copy when the current state was not written into its slot and
-a cast when it is not float32.
+five operators whatever the number of sources (one matrix-vector product scoring every buffer row
+into a preallocated scores buffer, one norm, one division, the softmax, one batched mix), plus a
+copy when the current state was not written into its slot and a cast when it is not float32.
+Its views of the buffer are made once per number of sources, not at every read.
 """
 
 from __future__ import annotations
@@ -117,11 +118,12 @@ def write_into(out: Tensor | None, op: Callable[..., Tensor], *args: Tensor) -> 
     :meth:`ActionMemory.current_slot`) and returned.
 
     Eagerly ``op(*args, out=out)``; under ``torch.compile``, whose Dynamo takes no ``out=`` into a
-    strided view, ``out.copy_(op(*args))``, which Inductor fuses.
+    strided view, and where autograd records an argument (``out=`` has no backward),
+    ``out.copy_(op(*args))``, which Inductor fuses.
     """
     if out is None:
         return op(*args)
-    if torch.compiler.is_compiling():
+    if torch.compiler.is_compiling() or (torch.is_grad_enabled() and any(a.requires_grad for a in args)):
         return out.copy_(op(*args))
     return op(*args, out=out)
 
@@ -148,6 +150,10 @@ class ActionMemory:
         self._buffer: Tensor | None = None  # [B, T, capacity + 1, D + 1] float32 (buffered)
         self._slot: Tensor | None = None  # the current state's slot [B, T, D] (buffered)
         self._slot_dtype: torch.dtype | None = None
+        self._rows: Tensor | None = None  # the buffer's states as one [B T (capacity + 1), D] matrix
+        self._scores: Tensor | None = None  # [B, T, capacity + 1] float32, a read's scores
+        self._scores_flat: Tensor | None = None
+        self._views: list[tuple[Tensor, Tensor, Tensor] | None] = []
         self._length = 0
 
     @property
@@ -200,8 +206,24 @@ class ActionMemory:
 
     def _allocate(self, like: Tensor) -> None:
         b, t, d = like.shape
-        self._buffer = torch.empty((b, t, self.capacity + 1, d + 1), device=like.device)
+        # zeros: the rows after the current one are scored too (one product over every row), never read
+        self._buffer = torch.zeros((b, t, self.capacity + 1, d + 1), device=like.device)
         self._buffer[..., -1].fill_(math.sqrt(d * self.eps))
+        self._rows = self._buffer.view(-1, d + 1)[:, :-1]  # [B T (capacity + 1), D], row stride D + 1
+        self._scores = torch.empty((b, t, self.capacity + 1), device=like.device)
+        self._scores_flat = self._scores.view(-1)
+        self._views = [None] * (self.capacity + 1)
+
+    def _views_at(self, length: int) -> tuple[Tensor, Tensor, Tensor]:
+        """The views a read of ``length`` earlier states uses, made once per length: its rows
+        with the constant column [B, T, M + 1, D + 1], the states [B T, M + 1, D] and the scores
+        [B, T, M + 1] (``bmm`` takes the strided states as they are)."""
+        views = self._views[length]
+        if views is None:
+            sources = self._buffer[:, :, : length + 1]
+            views = (sources, sources[..., :-1].flatten(0, 1), self._scores[..., : length + 1])
+            self._views[length] = views
+        return views
 
     def _append_buffered(self, state: Tensor) -> None:
         if self._buffer is None:
@@ -232,9 +254,11 @@ class ActionMemory:
         """a^ [B, T, D] and rho [B, T, M + 1] float32 from a buffered memory.
 
         ``a^`` has ``current``'s dtype, or, when ``current`` is the slot, that of the ``like``
-        given to :meth:`current_slot`. Per site: one norm of the M + 1 buffer rows (their last
-        column makes it ``sqrt(||A_i||^2 + D eps)``), one batched dot with ``q''``, one in-place
-        division, the softmax and one batched mix; the earlier states were written once each.
+        given to :meth:`current_slot`. Per site: one matrix-vector product of every buffer row
+        with ``q''`` (the buffer as one strided matrix; the rows after the current one are zeros
+        and not read), one norm of the M + 1 rows read (their last column makes it
+        ``sqrt(||A_i||^2 + D eps)``), one division, the softmax and one batched mix; the earlier
+        states were written once each.
 
         ``query`` is the site's folded query ``q''`` [D] (:func:`folded_queries`). ``current`` is
         copied into its slot unless it already is that slot (:meth:`current_slot`).
@@ -248,11 +272,10 @@ class ActionMemory:
         else:
             dtype = current.dtype
             slot.copy_(current)
-        sources = self._buffer[:, :, : self._length + 1]  # [B, T, M + 1, D + 1]
-        # [B T, M + 1, D] views (explicit bmm: matmul would copy the strided sources to fold them)
-        states = sources[..., :-1].flatten(0, 1)
-        eta = torch.bmm(states, query.view(1, -1, 1).expand(b * t, -1, 1)).view(b, t, -1)
-        eta = eta.div_(torch.linalg.vector_norm(sources, dim=-1))  # [B, T, M + 1]
-        rho = torch.softmax(eta, dim=-1)
+        sources, states, scores = self._views_at(self._length)
+        # every row in one matrix-vector product, into the scores buffer; the rows after the
+        # current one (zeros) are not read
+        write_into(self._scores_flat, torch.mv, self._rows, query)
+        rho = torch.softmax(torch.div(scores, torch.linalg.vector_norm(sources, dim=-1)), dim=-1)
         a_hat = torch.bmm(rho.view(b * t, 1, -1), states).view(b, t, -1)  # [B, T, D]
         return a_hat.to(dtype), rho

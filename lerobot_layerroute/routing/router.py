@@ -240,26 +240,115 @@ class LayerMixtureRouter(nn.Module):
         return mix_candidates(alpha, candidates), alpha
 
 
-def mix_candidates(alpha: Tensor, candidates: Sequence[Tensor] | Tensor) -> Tensor:
-    """V~ = sum_n alpha_n V_n with one weight per sample, shared over tokens.
+def _batchable(routers: Sequence[LayerMixtureRouter]) -> bool:
+    """Whether :func:`plan_routes` can fold these sites together (same query rule and sizes)."""
+    first = routers[0]
+    return len(routers) > 1 and all(
+        r.uses_query
+        and r.route in ("current", "initial")
+        and r.route == first.route
+        and r.num_candidates == first.num_candidates > 1
+        and r.d_sel == first.d_sel
+        and r.norm_v.eps == first.norm_v.eps
+        and r.norm_v.weight is not None
+        and r.norm_v.bias is not None
+        and r.norm_a.weight is not None
+        and r.norm_a.bias is not None
+        for r in routers
+    )
 
-    ``candidates`` is a sequence of K tensors [B, T, D] or one stacked [B, K, ...] tensor
-    (one batched matrix product whatever the trailing shape; the inference path stacks once
-    per observation). With one candidate, alpha is 1 and the candidate is returned as is.
+
+@torch.no_grad()
+def plan_routes(
+    routers: Sequence[LayerMixtureRouter], batch_size: int, device: torch.device, pooled_v: Tensor | None
+) -> list[RoutePlan]:
+    """The :class:`RoutePlan` of several sites that read the same pooled candidates [B, K, D_v].
+
+    Equal to ``[r.plan(batch_size, device, r.candidate_keys(pooled_v)) for r in routers]`` up to
+    float rounding. Where every site folds its keys (the same query rule, candidates and sizes:
+    StarVLA-pi's fixed cache) all sites are folded at once, each product batched over the sites,
+    so one observation's plans cost about a dozen operators instead of about eight per site:
+
+        k_s = W_k,s (w_s * LN_noaffine(p_V) + b_s),  M_s = (k_s^T W_q,s) * w_a,s / sqrt(d_sel),
+        c_s = k_s^T W_q,s b_a,s / sqrt(d_sel).
     """
-    if isinstance(candidates, Tensor):
+    if not routers:
+        return []
+    if pooled_v is None or not _batchable(routers):
+        return [
+            r.plan(
+                batch_size,
+                device,
+                r.candidate_keys(pooled_v) if r.uses_query and pooled_v is not None else None,
+            )
+            for r in routers
+        ]
+    first = routers[0]
+    b, k, d_v = pooled_v.shape
+
+    def stacked(get) -> Tensor:
+        return torch.stack([get(r) for r in routers]).float()
+
+    normed = F.layer_norm(pooled_v.float(), (d_v,), eps=first.norm_v.eps).view(1, b * k, d_v)
+    normed = torch.addcmul(
+        stacked(lambda r: r.norm_v.bias)[:, None], normed, stacked(lambda r: r.norm_v.weight)[:, None]
+    )  # [S, B K, D_v]
+    keys = torch.bmm(normed, stacked(lambda r: r.k_proj.weight).transpose(1, 2))  # [S, B K, d_sel]
+    projected = torch.bmm(keys, stacked(lambda r: r.q_proj.weight))  # [S, B K, D_a]
+    scale = 1.0 / math.sqrt(first.d_sel)
+    matrix = projected * stacked(lambda r: r.norm_a.weight).mul_(scale)[:, None]
+    offset = torch.bmm(projected, stacked(lambda r: r.norm_a.bias).mul_(scale)[..., None])  # [S, B K, 1]
+    matrix, offset = matrix.view(len(routers), b, k, -1), offset.view(len(routers), b, k, 1)
+    initial = first.route == "initial"
+    return [
+        RoutePlan(matrix=matrix[s], offset=offset[s], initial=initial, eps=r.norm_a.eps)
+        for s, r in enumerate(routers)
+    ]
+
+
+class StackedCandidates:
+    """Stacked candidates [B, K, ...] laid out once for their mixtures (:func:`mix_candidates`).
+
+    The inference path mixes the same stack at every denoising step: its layout (trailing
+    dimensions in memory order, flattened into one batched matrix) is worked out here once, so
+    each :meth:`mix` is one batched matrix product and two views.
+    """
+
+    def __init__(self, candidates: Tensor) -> None:
         b, k = candidates.shape[:2]
-        if k == 1:
-            return candidates[:, 0]
+        self.candidates = candidates
+        self._alpha_shape = (b, 1, k)
+        if k == 1:  # alpha is 1: the candidate itself
+            return
         # Trailing dimensions in memory order, so that flattening them is a view (a permuted
         # layout such as the adapter's cached keys/values is mixed without a copy).
         trailing = range(2, candidates.dim())
         order = sorted(trailing, key=lambda i: -candidates.stride(i))
         laid_out = candidates.permute(0, 1, *order)
-        mixed = torch.bmm(alpha.to(candidates.dtype).view(b, 1, k), laid_out.reshape(b, k, -1))
-        mixed = mixed.view(b, *laid_out.shape[2:])
+        self._flat = laid_out.reshape(b, k, -1)  # [B, K, prod(trailing)]
+        self._mixed_shape = (b, *laid_out.shape[2:])
         inverse = [0] + [1 + order.index(i) for i in trailing]
-        return mixed.permute(*inverse)
+        self._inverse = None if inverse == sorted(inverse) else inverse
+
+    def mix(self, alpha: Tensor) -> Tensor:
+        """V~ = sum_n alpha_n V_n [B, ...] for alpha [B, K]."""
+        if self._alpha_shape[2] == 1:
+            return self.candidates[:, 0]
+        weights = alpha.to(self._flat.dtype).view(self._alpha_shape)
+        mixed = torch.bmm(weights, self._flat).view(self._mixed_shape)
+        return mixed if self._inverse is None else mixed.permute(*self._inverse)
+
+
+def mix_candidates(alpha: Tensor, candidates: Sequence[Tensor] | Tensor) -> Tensor:
+    """V~ = sum_n alpha_n V_n with one weight per sample, shared over tokens.
+
+    ``candidates`` is a sequence of K tensors [B, T, D] or one stacked [B, K, ...] tensor
+    (one batched matrix product whatever the trailing shape, :class:`StackedCandidates`; the
+    inference path stacks once per observation). With one candidate, alpha is 1 and the
+    candidate is returned as is.
+    """
+    if isinstance(candidates, Tensor):
+        return StackedCandidates(candidates).mix(alpha)
     w = alpha.to(candidates[0].dtype)
     out = candidates[0] * w[:, 0, None, None]
     for n in range(1, len(candidates)):

@@ -38,6 +38,7 @@ from lerobot_layerroute.routing import (
     RoutingConfig,
     RoutingLayout,
     RoutingRecorder,
+    StackedCandidates,
     attention_mask,
     boundary_slot,
     folded_queries,
@@ -100,6 +101,8 @@ class RouteState:
     #: (or their fixed mixture [B, 2, H, T_v, d_h] where alpha is fixed), and the SDPA mask.
     plans: dict[int, RoutePlan] = field(default_factory=dict)
     projected: dict[int, Tensor] = field(default_factory=dict)
+    #: The ``projected`` stacks that each step mixes (alpha follows the action state), laid out once.
+    projected_stacks: dict[int, StackedCandidates] = field(default_factory=dict)
     adapter_mask: Tensor | None = None
     #: Inference: every reread site's folded query [S, D_a] (row = layer), computed once per
     #: observation; with it each denoising step keeps its reread sources in a preallocated buffer.
@@ -205,9 +208,11 @@ class PI05LayerRoute(nn.Module):
             plan = site.router.plan(candidates.shape[0], candidates.device, keys)
             projected = site.adapter.project_context_heads(candidates)  # [B, K, 2, H, T_v, d_h]
             state.plans[site.layer] = plan
-            state.projected[site.layer] = (
-                mix_candidates(plan.alpha, projected) if plan.alpha is not None else projected
-            )
+            if plan.alpha is None:
+                state.projected[site.layer] = projected
+                state.projected_stacks[site.layer] = StackedCandidates(projected)
+            else:
+                state.projected[site.layer] = mix_candidates(plan.alpha, projected)
 
     def adapt(self, site: PI05RouteSite, suffix: Tensor, state: RouteState) -> Tensor:
         """Step 1: routed VLM mixture through the cross-attention adapter (residual)."""
@@ -216,8 +221,8 @@ class PI05LayerRoute(nn.Module):
         plan = state.plans.get(site.layer)
         if plan is not None:  # inference cache
             alpha = plan.weights(suffix, state.action_init)
-            kv = state.projected[site.layer]
-            kv = kv if plan.alpha is not None else mix_candidates(alpha, kv)
+            stack = state.projected_stacks.get(site.layer)
+            kv = state.projected[site.layer] if stack is None else stack.mix(alpha)
             out = site.adapter.attend_residual(suffix, kv, state.adapter_mask)
         else:
             candidates = [state.bank[h] for h in site.boundaries]

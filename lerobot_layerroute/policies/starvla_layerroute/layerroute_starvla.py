@@ -30,10 +30,12 @@ from lerobot_layerroute.routing import (
     RoutingConfig,
     RoutingLayout,
     RoutingRecorder,
+    StackedCandidates,
     fixed_boundaries,
     folded_queries,
     masked_mean,
     mix_candidates,
+    plan_routes,
     reread_memory_layers,
 )
 
@@ -64,6 +66,7 @@ class VLMContext:
     #: Inference only: each cross block's route plan, and the mixture itself where alpha is fixed.
     plans: dict[int, RoutePlan] = field(default_factory=dict)
     mixtures: dict[int, Tensor] = field(default_factory=dict)
+    candidates: StackedCandidates | None = None  # ``stacked``, laid out once for every step's mix
     #: Inference: every block's folded reread query [num_blocks, D], once per observation;
     #: with it each denoising step keeps its reread sources in a preallocated buffer.
     reread_queries: Tensor | None = None
@@ -150,19 +153,23 @@ class StarVLALayerRoute(nn.Module):
     def prepare_inference(self, context: VLMContext) -> None:
         """Per-observation work of the inference path, shared by every denoising step.
 
-        Each cross block gets its :class:`~lerobot_layerroute.routing.RoutePlan`: the cached
-        keys folded into the query projection, or the fixed alpha and its mixture for rules
-        that ignore the action state.
+        Each cross block gets its :class:`~lerobot_layerroute.routing.RoutePlan`: the keys
+        folded into the query projection (all sites at once, :func:`~lerobot_layerroute.routing.plan_routes`,
+        from the pooled candidates), or the fixed alpha and its mixture for rules that ignore
+        the action state.
         """
         if self.rereads is not None:
             context.reread_queries = folded_queries(list(self.rereads))
         if not self.routing.router:
             return
         batch, device = context.stacked.shape[0], context.stacked.device
-        for b in self.cross_blocks:
-            context.plans[b] = plan = self.routers[str(b)].plan(batch, device, context.keys.get(b))
+        context.candidates = StackedCandidates(context.stacked)
+        routers = [self.routers[str(b)] for b in self.cross_blocks]
+        plans = plan_routes(routers, batch, device, context.pooled)  # every site at once
+        for b, plan in zip(self.cross_blocks, plans, strict=True):
+            context.plans[b] = plan
             if plan.alpha is not None:
-                context.mixtures[b] = mix_candidates(plan.alpha, context.stacked)
+                context.mixtures[b] = context.candidates.mix(plan.alpha)
 
     def run(
         self,
@@ -207,7 +214,7 @@ class StarVLALayerRoute(nn.Module):
         if plan is not None:  # inference: one batched matrix-vector product, softmax, one mix
             alpha = plan.weights(a, a_init)
             mixture = context.mixtures.get(block)
-            return (mix_candidates(alpha, context.stacked) if mixture is None else mixture), alpha
+            return (context.candidates.mix(alpha) if mixture is None else mixture), alpha
         router: LayerMixtureRouter = self.routers[str(block)]
         alpha = router.route_weights(
             a, action_init=a_init, pooled_v=context.pooled, keys=context.keys.get(block)

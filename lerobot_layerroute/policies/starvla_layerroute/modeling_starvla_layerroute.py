@@ -101,7 +101,8 @@ class StarVLALayerRoutePytorch(RoutedModel, nn.Module):
     ) -> VLMContext:
         """The routers' context of cached VLM states (plus the inference caches when ``inference``)."""
         cache = self.config.inference_cache
-        context = self.layerroute.build_context(states, mask, cache_keys=cache)
+        # inference with the cache: the route plans fold every site's keys at once instead
+        context = self.layerroute.build_context(states, mask, cache_keys=cache and not inference)
         if inference and cache:
             self.layerroute.prepare_inference(context)
         return context
